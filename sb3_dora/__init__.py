@@ -1,0 +1,9 @@
+"""sb3-dora: DORA (ICML 2024), debiased offline representation learning for fast online adaptation in
+non-stationary dynamics, as a Stable-Baselines3 extension.
+
+Importing it registers the ``nonstationary_envs`` environments with Gymnasium.
+"""
+
+import nonstationary_envs  # noqa: F401  (registers the Dora* env ids)
+
+__version__ = "0.1.0"

@@ -1,0 +1,99 @@
+"""The ``sb3-dora`` command line."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from sb3_dora.data.storage import STORAGE_FORMATS, DatasetError, checksum
+
+
+def _task_list(text: str) -> list[int]:
+    try:
+        return [int(part) for part in text.split(",") if part.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected task indices such as 0,1,2; got {text!r}") from None
+
+
+def _cmd_collect(args: argparse.Namespace) -> int:
+    from sb3_dora.data.collect import collect
+
+    folders = collect(
+        args.env,
+        args.out,
+        tasks=args.tasks,
+        transitions=args.transitions,
+        n_jobs=args.n_jobs,
+        seed=args.seed,
+        storage=args.storage,
+        config=args.config,
+        progress_bar=not args.no_progress,
+    )
+    print(f"{len(folders)} task dataset(s) in {Path(args.out).resolve()}: inspect them with `sb3-dora inspect {args.out}`")
+    return 0
+
+
+def _cmd_inspect(args: argparse.Namespace) -> int:
+    from sb3_dora.data.dataset import MultiTaskDataset, load_task_datasets
+
+    tasks = load_task_datasets(args.dir)
+    MultiTaskDataset(tasks)  # the cross-task checks: one family, distinct indices, same spaces
+    first = tasks[0]
+    print(f"{Path(args.dir).resolve()}: {first.env_id}, {len(tasks)} task(s), storage {first.meta['storage']}, "
+          f"collected by {first.meta['collection'].get('algorithm', '?')}")
+    header = f"{'task':>4} {'log_scale':>9} {'multiplier':>10} {'transitions':>11} {'episodes':>8} " \
+             f"{'min return':>11} {'max return':>11}  checksum"
+    print(header)
+    for task in tasks:
+        returns = task.meta["episode_returns"]
+        low, high = (f"{min(returns):11.1f}", f"{max(returns):11.1f}") if returns else (f"{'-':>11}", f"{'-':>11}")
+        print(f"{task.task_index:>4} {task.meta['task']['log_scale']:>9.3f} {task.meta['task']['multiplier']:>10.3f} "
+              f"{len(task):>11} {len(returns):>8} {low} {high}  {checksum(task.arrays)[:16]}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """:return: the parser of the ``sb3-dora`` command."""
+    parser = argparse.ArgumentParser(prog="sb3-dora", description="DORA offline meta-RL for non-stationary dynamics.")
+    commands = parser.add_subparsers(dest="command", required=True)
+
+    collect = commands.add_parser("collect", help="collect one offline dataset per training task with SAC")
+    collect.add_argument("--env", required=True, help="env id, e.g. DoraPendulumGravity-v0")
+    collect.add_argument("--out", required=True, help="dataset folder (created; finished tasks are kept)")
+    collect.add_argument("--tasks", type=_task_list, default=None, help="train task indices, e.g. 0,1,2 (default all)")
+    collect.add_argument("--transitions", type=int, default=None, help="transitions per task (default: the config's)")
+    collect.add_argument("--n-jobs", type=int, default=1, help="tasks collected in parallel processes")
+    collect.add_argument("--seed", type=int, default=0)
+    collect.add_argument("--storage", choices=STORAGE_FORMATS, default="minari")
+    collect.add_argument("--config", default=None, help="rl-zoo SAC config (default: zoo_configs/sac.yml)")
+    collect.add_argument("--no-progress", action="store_true", help="no progress bar")
+    collect.set_defaults(func=_cmd_collect)
+
+    inspect = commands.add_parser("inspect", help="validate a dataset folder and print a table per task")
+    inspect.add_argument("dir")
+    inspect.set_defaults(func=_cmd_inspect)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the command line.
+
+    :param argv: the arguments, default ``sys.argv[1:]``
+    :return: the exit code: 0 on success, 1 for invalid data or arguments
+    """
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except (DatasetError, ValueError) as error:
+        print(f"sb3-dora {args.command}: error: {error}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print(f"sb3-dora {args.command}: interrupted; finished tasks are kept, run the same command to go on.",
+              file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,345 @@
+"""Behaviour-data collection: SB3's SAC trained on each training task, every transition it experiences kept.
+
+The paper's datasets are the replay buffers of one SAC agent per training task (SPEC 3): a mix of policies from
+random (the first ``learning_starts`` steps) to good, and a different behaviour policy in every task. Here a
+wrapper records each transition exactly as the env produced it (terminated and truncated kept apart, the true
+final observation kept), which is what the replay buffer holds, up to ``n_transitions``.
+
+Tasks run in worker processes with one torch thread each, so the data do not depend on ``n_jobs``. A task is
+written atomically when it is complete; a re-run skips finished tasks and collects the rest.
+"""
+
+from __future__ import annotations
+
+import inspect
+import multiprocessing
+import os
+import shutil
+import signal
+import time
+from collections.abc import Callable, Sequence
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+from stable_baselines3 import SAC
+from stable_baselines3.common.callbacks import BaseCallback
+from tqdm.auto import tqdm
+
+import nonstationary_envs
+from sb3_dora.config import default_config_path, load_hyperparams
+from sb3_dora.data.storage import (
+    META_FILE,
+    MODEL_FILE,
+    STORAGE_FORMATS,
+    DatasetError,
+    build_meta,
+    task_dir_name,
+    write_task_dataset,
+)
+
+#: rl-zoo keys that change the env or the training loop, which collection does not support.
+_UNSUPPORTED_ZOO_KEYS = ("normalize", "n_envs", "env_wrapper", "vec_env_wrapper", "frame_stack", "callback")
+_SAC_ARGS = set(inspect.signature(SAC.__init__).parameters) - {"self", "policy", "env", "seed", "verbose"}
+
+
+class TransitionRecorder(gym.Wrapper):
+    """Record every transition ``(s, a, r, s', terminated, truncated)`` into preallocated arrays.
+
+    :param env: the env to record
+    :param capacity: the number of transitions kept; later steps pass through unrecorded
+    """
+
+    def __init__(self, env: gym.Env, capacity: int) -> None:
+        super().__init__(env)
+        obs_space, act_space = env.observation_space, env.action_space
+        self.capacity = int(capacity)
+        self.size = 0
+        self.arrays = {
+            "observations": np.zeros((capacity, *obs_space.shape), dtype=obs_space.dtype),
+            "actions": np.zeros((capacity, *act_space.shape), dtype=act_space.dtype),
+            "rewards": np.zeros(capacity, dtype=np.float32),
+            "next_observations": np.zeros((capacity, *obs_space.shape), dtype=obs_space.dtype),
+            "terminated": np.zeros(capacity, dtype=bool),
+            "truncated": np.zeros(capacity, dtype=bool),
+        }
+        self._last_obs: np.ndarray | None = None
+
+    def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
+        obs, info = self.env.reset(**kwargs)
+        self._last_obs = obs
+        return obs, info
+
+    def step(self, action: Any) -> tuple[Any, Any, bool, bool, dict[str, Any]]:
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        if self.size < self.capacity:
+            i = self.size
+            self.arrays["observations"][i] = self._last_obs
+            self.arrays["actions"][i] = action
+            self.arrays["rewards"][i] = reward
+            self.arrays["next_observations"][i] = obs
+            self.arrays["terminated"][i] = terminated
+            self.arrays["truncated"][i] = truncated
+            self.size += 1
+        self._last_obs = obs
+        return obs, reward, terminated, truncated, info
+
+    def recorded(self) -> dict[str, np.ndarray]:
+        """:return: the recorded transitions (views of the first ``size`` rows)."""
+        return {key: array[: self.size] for key, array in self.arrays.items()}
+
+
+class _ReportProgress(BaseCallback):
+    """Report the number of new env steps to ``report`` every ``every`` steps."""
+
+    def __init__(self, report: Callable[[int], None], every: int = 500) -> None:
+        super().__init__()
+        self.report = report
+        self.every = every
+        self._reported = 0
+
+    def _on_step(self) -> bool:
+        if self.num_timesteps - self._reported >= self.every:
+            self.report(self.num_timesteps - self._reported)
+            self._reported = self.num_timesteps
+        return True
+
+    def _on_training_end(self) -> None:
+        self.report(self.num_timesteps - self._reported)
+        self._reported = self.num_timesteps
+
+
+def sac_hyperparams(hyperparams: dict[str, Any]) -> tuple[int, str, dict[str, Any]]:
+    """Split an rl-zoo SAC entry into the budget, the policy and the keyword arguments of ``SAC``.
+
+    :param hyperparams: one env id's entry of ``zoo_configs/sac.yml``
+    :return: ``n_timesteps``, the policy name and the remaining ``SAC`` keyword arguments
+    :raises ValueError: for keys that collection does not support or that ``SAC`` does not take
+    """
+    kwargs = dict(hyperparams)
+    n_timesteps = int(float(kwargs.pop("n_timesteps")))
+    policy = kwargs.pop("policy", "MlpPolicy")
+    unsupported = [k for k in kwargs if k in _UNSUPPORTED_ZOO_KEYS]
+    if unsupported:
+        raise ValueError(f"Collection does not support the rl-zoo keys {unsupported}: remove them from the config.")
+    unknown = sorted(set(kwargs) - _SAC_ARGS)
+    if unknown:
+        raise ValueError(f"Unknown SAC hyperparameters {unknown}: see stable_baselines3.SAC for the allowed ones.")
+    for key, value in kwargs.items():
+        if isinstance(value, str) and value.startswith("lin_"):
+            raise ValueError(f"Schedules such as {key}={value!r} are not supported: give a constant.")
+    return n_timesteps, policy, kwargs
+
+
+def task_seed(seed: int, task: int) -> int:
+    """:return: the seed of one task's SAC run, derived from the collection seed and the task index."""
+    return int(np.random.SeedSequence([int(seed), int(task)]).generate_state(1)[0] % (2**31))
+
+
+@contextmanager
+def _torch_threads(n: int):
+    previous = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(previous)
+
+
+def collect_task(
+    env_id: str,
+    task: int,
+    out: str | os.PathLike,
+    n_transitions: int,
+    seed: int,
+    hyperparams: dict[str, Any],
+    storage: str = "minari",
+    report: Callable[[int], None] | None = None,
+) -> Path:
+    """Train SAC on one training task and write its transitions as ``out/task_XX``.
+
+    :param env_id: a registered family id
+    :param task: index of the task in the ``train`` split
+    :param out: the dataset folder
+    :param n_transitions: transitions kept (SAC trains for exactly this many env steps)
+    :param seed: the collection seed (the task's own seed is derived from it)
+    :param hyperparams: the env id's entry of the SAC config
+    :param storage: ``"minari"`` or ``"npz"``
+    :param report: called with the number of new env steps, for progress bars
+    :return: the task's folder
+    """
+    _, policy, sac_kwargs = sac_hyperparams(hyperparams)
+    env_kwargs = {"split": "train", "task": int(task)}
+    recorder = TransitionRecorder(gym.make(env_id, **env_kwargs), n_transitions)
+    run_seed = task_seed(seed, task)
+    with _torch_threads(1):
+        model = SAC(policy, recorder, seed=run_seed, verbose=0, **sac_kwargs)
+        callback = _ReportProgress(report) if report is not None else None
+        model.learn(total_timesteps=n_transitions, callback=callback, progress_bar=False)
+    task_info = recorder.env.get_wrapper_attr("task").to_dict()
+    task_info["parameter"] = nonstationary_envs.parameter_name(env_id)
+    collection = {
+        "algorithm": "SAC",
+        "library": "stable-baselines3",
+        "hyperparameters": dict(hyperparams),
+        "seed": int(seed),
+        "task_seed": run_seed,
+        "n_transitions": int(n_transitions),
+        "versions": _versions(),
+    }
+    arrays = recorder.recorded()
+    meta = build_meta(
+        arrays, env_id, env_kwargs, task_info, recorder.observation_space, recorder.action_space, collection
+    )
+    return write_task_dataset(out, arrays, meta, storage=storage, extra_files={MODEL_FILE: model.save})
+
+
+def _versions() -> dict[str, str]:
+    import mujoco
+    import stable_baselines3
+
+    return {
+        "stable_baselines3": stable_baselines3.__version__,
+        "torch": torch.__version__,
+        "gymnasium": gym.__version__,
+        "mujoco": mujoco.__version__,
+        "nonstationary_envs": nonstationary_envs.__version__,
+    }
+
+
+def _remove_stale_temporaries(out: Path) -> None:
+    """Delete temporary folders left by interrupted runs whose process is gone."""
+    for path in out.glob(".tmp-*"):
+        try:
+            pid = int(path.name.split("-")[2])
+            os.kill(pid, 0)
+        except (IndexError, ValueError, ProcessLookupError):
+            shutil.rmtree(path, ignore_errors=True)
+        except PermissionError:  # alive, owned by someone else
+            pass
+
+
+def _check_finished(folder: Path, env_id: str, n_transitions: int, seed: int, hyperparams: dict[str, Any]) -> None:
+    import json
+
+    meta = json.loads((folder / META_FILE).read_text())
+    before = {"env": meta["env_id"], "transitions": meta["collection"]["n_transitions"],
+              "seed": meta["collection"]["seed"], "hyperparameters": meta["collection"]["hyperparameters"]}
+    now = {"env": env_id, "transitions": n_transitions, "seed": seed, "hyperparameters": hyperparams}
+    differ = {key: (before[key], now[key]) for key in now if before[key] != now[key]}
+    if differ:
+        details = "; ".join(f"{key}: {old!r} there, {new!r} now" for key, (old, new) in differ.items())
+        raise DatasetError(
+            f"{folder} was collected with other settings ({details}): use another --out, or delete {folder} "
+            "to collect it again."
+        )
+
+
+def _worker_init() -> None:
+    torch.set_num_threads(1)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides what an interrupt does
+
+
+def _worker(queue: Any, kwargs: dict[str, Any]) -> str:
+    return str(collect_task(report=lambda n: queue.put(n), **kwargs))
+
+
+def collect(
+    env_id: str,
+    out: str | os.PathLike,
+    tasks: Sequence[int] | None = None,
+    transitions: int | None = None,
+    n_jobs: int = 1,
+    seed: int = 0,
+    storage: str = "minari",
+    config: str | os.PathLike | None = None,
+    progress_bar: bool = True,
+) -> list[Path]:
+    """Collect one offline dataset per training task (``sb3-dora collect``).
+
+    :param env_id: a registered family id, e.g. ``"DoraPendulumGravity-v0"``
+    :param out: the dataset folder (created if needed)
+    :param tasks: indices of the ``train`` tasks to collect, default all 10
+    :param transitions: transitions per task, default the config's ``n_timesteps`` (the paper's budget)
+    :param n_jobs: tasks collected in parallel worker processes
+    :param seed: the collection seed: the same seed gives the same data
+    :param storage: ``"minari"`` (default) or ``"npz"``
+    :param config: an rl-zoo SAC config, default the packaged ``zoo_configs/sac.yml``
+    :param progress_bar: show a progress bar over all transitions
+    :return: the folders of all requested tasks (collected now or before)
+    :raises ValueError: for bad arguments; :class:`DatasetError` when ``out`` holds other data
+    """
+    nonstationary_envs.task_set(env_id, "train")  # validates the id
+    if storage not in STORAGE_FORMATS:
+        raise ValueError(f"Unknown storage {storage!r}: the allowed storages are {', '.join(STORAGE_FORMATS)}.")
+    if int(n_jobs) < 1:
+        raise ValueError(f"n_jobs must be at least 1, got {n_jobs}.")
+    hyperparams = load_hyperparams(env_id, config or default_config_path("sac"))
+    budget, _, _ = sac_hyperparams(hyperparams)
+    n_transitions = int(transitions if transitions is not None else budget)
+    if n_transitions < 1:
+        raise ValueError(f"transitions must be at least 1, got {transitions}.")
+    tasks = list(range(nonstationary_envs.N_TASKS)) if tasks is None else [int(k) for k in tasks]
+    for k in tasks:
+        nonstationary_envs.tasks.check_task_index(k, "train")
+    if len(set(tasks)) != len(tasks):
+        raise ValueError(f"Task indices repeat in {tasks}.")
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    _remove_stale_temporaries(out)
+    folders = {k: out / task_dir_name(k) for k in tasks}
+    todo = []
+    for k, folder in folders.items():
+        if (folder / META_FILE).is_file():
+            _check_finished(folder, env_id, n_transitions, seed, hyperparams)
+        else:
+            todo.append(k)
+    if not todo:
+        return list(folders.values())
+
+    jobs = [
+        dict(env_id=env_id, task=k, out=str(out), n_transitions=n_transitions, seed=seed, hyperparams=hyperparams,
+             storage=storage)
+        for k in todo
+    ]
+    bar = tqdm(
+        total=len(todo) * n_transitions, unit="transition", desc=f"collect {len(todo)} task(s)",
+        disable=not progress_bar, smoothing=0.05,
+    )
+    with bar:
+        if int(n_jobs) == 1:
+            for job in jobs:
+                collect_task(report=bar.update, **job)
+        else:
+            _run_in_workers(jobs, min(int(n_jobs), len(jobs)), bar)
+    return list(folders.values())
+
+
+def _run_in_workers(jobs: list[dict[str, Any]], n_jobs: int, bar: tqdm) -> None:
+    # spawn, not fork: a forked torch or MuJoCo can hang; one process per task keeps runs independent.
+    context = multiprocessing.get_context("spawn")
+    with context.Manager() as manager:
+        queue = manager.Queue()
+        pool = context.Pool(n_jobs, initializer=_worker_init, maxtasksperchild=1)
+        try:
+            results = [pool.apply_async(_worker, (queue, job)) for job in jobs]
+            while not all(r.ready() for r in results):
+                time.sleep(0.2)
+                while not queue.empty():
+                    bar.update(queue.get())
+            for r in results:
+                r.get()  # re-raises a worker's error here
+            while not queue.empty():
+                bar.update(queue.get())
+            pool.close()
+        except BaseException:
+            # Interrupted or failed: stop every worker now. Their unfinished tasks were never renamed into
+            # place; the next run removes their temporary folders and collects them again.
+            pool.terminate()
+            raise
+        finally:
+            pool.join()

@@ -1,0 +1,376 @@
+"""One task's offline dataset on disk: Minari (the default) or a dependency-free ``.npz``, validated on load.
+
+A task's dataset is a folder::
+
+    task_03/
+        meta.json          env id and kwargs, task (index, u, m), spaces, collection algorithm, its
+                           hyperparameters and seed, episode returns and lengths, the arrays' checksum
+        minari/            a Minari dataset (``minari.MinariDataset("task_03/minari")`` reads it), or
+        transitions.npz    the same arrays in one uncompressed npz (read with ``allow_pickle=False``)
+        sac_model.zip      the behaviour policy, when the data came from ``sb3-dora collect``
+
+The folder is written under a temporary name and renamed into place (atomic on POSIX), so a folder named
+``task_XX`` is always complete: an interrupted write leaves a temporary folder, never a partial dataset.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import uuid
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+#: Version of the on-disk layout, checked on load.
+FORMAT_VERSION = 1
+#: Storage formats: Minari (HDF5 backend) and plain ``.npz``.
+STORAGE_FORMATS = ("minari", "npz")
+META_FILE = "meta.json"
+NPZ_FILE = "transitions.npz"
+MINARI_DIR = "minari"
+MODEL_FILE = "sac_model.zip"
+#: Per-transition arrays, in the order the checksum reads them.
+ARRAY_KEYS = ("observations", "actions", "rewards", "next_observations", "terminated", "truncated")
+
+
+class DatasetError(ValueError):
+    """An offline dataset is missing, damaged or inconsistent; the message says which file and how to fix it."""
+
+
+def task_dir_name(index: int) -> str:
+    """:return: the folder name of a task's dataset, ``task_XX``."""
+    return f"task_{index:02d}"
+
+
+def space_to_dict(space: gym.Space) -> dict[str, Any]:
+    """Describe a Box space in JSON-compatible form.
+
+    :param space: a ``gymnasium.spaces.Box``
+    :return: its type, shape, dtype, low and high
+    :raises DatasetError: for any other kind of space
+    """
+    if not isinstance(space, gym.spaces.Box):
+        raise DatasetError(f"Only Box spaces are supported by the offline datasets, got {space}.")
+    return {
+        "type": "Box",
+        "shape": list(space.shape),
+        "dtype": str(space.dtype),
+        "low": space.low.tolist(),
+        "high": space.high.tolist(),
+    }
+
+
+def space_from_dict(spec: dict[str, Any]) -> gym.spaces.Box:
+    """:return: the Box space described by :func:`space_to_dict`."""
+    dtype = np.dtype(spec["dtype"])
+    return gym.spaces.Box(
+        low=np.array(spec["low"], dtype=dtype), high=np.array(spec["high"], dtype=dtype), dtype=dtype
+    )
+
+
+def checksum(arrays: dict[str, np.ndarray]) -> str:
+    """A content checksum of a dataset's arrays (their dtypes, shapes and bytes).
+
+    :param arrays: the per-transition arrays, keyed by :data:`ARRAY_KEYS`
+    :return: the sha256 hex digest
+    """
+    digest = hashlib.sha256()
+    for key in ARRAY_KEYS:
+        array = np.ascontiguousarray(arrays[key])
+        digest.update(f"{key}:{array.dtype.str}:{array.shape}".encode())
+        digest.update(array.tobytes())
+    return digest.hexdigest()
+
+
+def episode_bounds(terminated: np.ndarray, truncated: np.ndarray) -> np.ndarray:
+    """Start and end (exclusive) of every episode in a transition sequence.
+
+    An episode ends after a transition that is terminated or truncated; the last one may be unfinished (the
+    collection budget ran out mid-episode).
+
+    :param terminated: per-transition termination flags
+    :param truncated: per-transition truncation flags
+    :return: an int array of shape ``(n_episodes, 2)``
+    """
+    n = len(terminated)
+    ends = np.flatnonzero(np.logical_or(terminated, truncated)) + 1
+    if n and (len(ends) == 0 or ends[-1] != n):
+        ends = np.append(ends, n)
+    starts = np.concatenate([[0], ends[:-1]]).astype(np.int64)
+    return np.stack([starts, ends], axis=1).astype(np.int64) if n else np.zeros((0, 2), np.int64)
+
+
+def finished_episode_returns(arrays: dict[str, np.ndarray]) -> tuple[list[float], list[int]]:
+    """Returns and lengths of the episodes that ended (terminated or truncated), in order.
+
+    :param arrays: the per-transition arrays
+    :return: the returns and the lengths; an unfinished last episode is left out
+    """
+    done = np.logical_or(arrays["terminated"], arrays["truncated"])
+    bounds = episode_bounds(arrays["terminated"], arrays["truncated"])
+    finished = [(s, e) for s, e in bounds if done[e - 1]]
+    cumulative = np.concatenate([[0.0], np.cumsum(arrays["rewards"], dtype=np.float64)])
+    return [float(cumulative[e] - cumulative[s]) for s, e in finished], [int(e - s) for s, e in finished]
+
+
+@dataclass
+class TaskDataset:
+    """The transitions of one training task, with their metadata.
+
+    :param arrays: per-transition arrays keyed by :data:`ARRAY_KEYS`: observations and next observations of
+        shape ``(n, *obs_shape)`` in the observation space's dtype, actions of shape ``(n, *act_shape)`` in the
+        action space's dtype, rewards (float32), terminated and truncated (bool)
+    :param meta: the dataset's metadata (see the module docstring)
+    :param path: the folder it was loaded from, if any
+    """
+
+    arrays: dict[str, np.ndarray]
+    meta: dict[str, Any]
+    path: Path | None = field(default=None)
+
+    @property
+    def task_index(self) -> int:
+        """Index of the task in the ``train`` split."""
+        return int(self.meta["task"]["index"])
+
+    @property
+    def env_id(self) -> str:
+        """The environment family the data comes from."""
+        return str(self.meta["env_id"])
+
+    @property
+    def observation_space(self) -> gym.spaces.Box:
+        """The observation space the data was collected in."""
+        return space_from_dict(self.meta["observation_space"])
+
+    @property
+    def action_space(self) -> gym.spaces.Box:
+        """The action space the data was collected in."""
+        return space_from_dict(self.meta["action_space"])
+
+    def __len__(self) -> int:
+        return len(self.arrays["rewards"])
+
+
+def build_meta(
+    arrays: dict[str, np.ndarray],
+    env_id: str,
+    env_kwargs: dict[str, Any],
+    task: dict[str, Any],
+    observation_space: gym.Space,
+    action_space: gym.Space,
+    collection: dict[str, Any],
+) -> dict[str, Any]:
+    """Assemble a dataset's metadata, with the episode returns and checksum computed from its arrays.
+
+    :param arrays: the per-transition arrays
+    :param env_id: the family's Gymnasium id
+    :param env_kwargs: keyword arguments of ``gymnasium.make`` that recreate the task's env
+    :param task: the task's fields (index, log_scale, multiplier, parameter, ...)
+    :param observation_space: the env's observation space
+    :param action_space: the env's action space
+    :param collection: how the data was collected (algorithm, hyperparameters, seed, ...)
+    :return: the metadata dict
+    """
+    returns, lengths = finished_episode_returns(arrays)
+    return {
+        "format_version": FORMAT_VERSION,
+        "env_id": env_id,
+        "env_kwargs": dict(env_kwargs),
+        "task": dict(task),
+        "observation_space": space_to_dict(observation_space),
+        "action_space": space_to_dict(action_space),
+        "collection": dict(collection),
+        "n_transitions": len(arrays["rewards"]),
+        "episode_returns": returns,
+        "episode_lengths": lengths,
+        "checksum": checksum(arrays),
+    }
+
+
+def _write_minari(folder: Path, arrays: dict[str, np.ndarray], meta: dict[str, Any]) -> None:
+    import minari
+    from minari.data_collector.episode_buffer import EpisodeBuffer
+    from minari.dataset.minari_storage import MinariStorage
+
+    storage = MinariStorage.new(
+        folder.resolve(),
+        observation_space=space_from_dict(meta["observation_space"]),
+        action_space=space_from_dict(meta["action_space"]),
+        data_format="hdf5",
+    )
+    episodes = []
+    for i, (start, end) in enumerate(episode_bounds(arrays["terminated"], arrays["truncated"])):
+        # Minari keeps T + 1 observations per episode: the T states and the last next state.
+        observations = np.concatenate([arrays["observations"][start:end], arrays["next_observations"][end - 1 : end]])
+        episodes.append(
+            EpisodeBuffer(
+                id=i,
+                observations=observations,
+                actions=arrays["actions"][start:end],
+                rewards=arrays["rewards"][start:end],
+                terminations=arrays["terminated"][start:end],
+                truncations=arrays["truncated"][start:end],
+            )
+        )
+    storage.update_episodes(episodes)
+    family = meta["env_id"].removeprefix("Dora").removesuffix("-v0").lower()
+    storage.update_metadata(
+        {
+            "dataset_id": f"sb3-dora/{family}-task{meta['task']['index']:02d}-v0",
+            "algorithm_name": str(meta["collection"].get("algorithm", "")),
+            "minari_version": minari.__version__,
+        }
+    )
+
+
+def _read_minari(folder: Path, meta: dict[str, Any]) -> dict[str, np.ndarray]:
+    from minari import MinariDataset
+
+    dataset = MinariDataset(folder.resolve())
+    episodes = list(dataset.iterate_episodes())
+    obs_dtype = np.dtype(meta["observation_space"]["dtype"])
+    act_dtype = np.dtype(meta["action_space"]["dtype"])
+    return {
+        "observations": np.concatenate([e.observations[:-1] for e in episodes]).astype(obs_dtype, copy=False),
+        "actions": np.concatenate([e.actions for e in episodes]).astype(act_dtype, copy=False),
+        "rewards": np.concatenate([e.rewards for e in episodes]).astype(np.float32, copy=False),
+        "next_observations": np.concatenate([e.observations[1:] for e in episodes]).astype(obs_dtype, copy=False),
+        "terminated": np.concatenate([e.terminations for e in episodes]).astype(bool, copy=False),
+        "truncated": np.concatenate([e.truncations for e in episodes]).astype(bool, copy=False),
+    }
+
+
+def write_task_dataset(
+    out_dir: str | os.PathLike,
+    arrays: dict[str, np.ndarray],
+    meta: dict[str, Any],
+    storage: str = "minari",
+    extra_files: dict[str, Callable[[Path], Any]] | None = None,
+) -> Path:
+    """Write one task's dataset atomically as ``out_dir/task_XX``.
+
+    :param out_dir: the multi-task dataset folder
+    :param arrays: the per-transition arrays
+    :param meta: metadata from :func:`build_meta`
+    :param storage: ``"minari"`` or ``"npz"``
+    :param extra_files: more files of the task's folder: name -> a function that writes it to the path it is
+        given (e.g. ``{"sac_model.zip": model.save}``)
+    :return: the task's folder
+    :raises DatasetError: for an unknown storage, invalid arrays, or a task folder that already exists
+    """
+    if storage not in STORAGE_FORMATS:
+        raise DatasetError(f"Unknown storage {storage!r}: the allowed storages are {', '.join(STORAGE_FORMATS)}.")
+    validate_arrays(arrays, meta, where=f"task {meta['task']['index']}")
+    out_dir = Path(out_dir)
+    final = out_dir / task_dir_name(int(meta["task"]["index"]))
+    if final.exists():
+        raise DatasetError(f"{final} already exists: remove it to collect this task again.")
+    tmp = out_dir / f".tmp-{final.name}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+    tmp.mkdir(parents=True)
+    try:
+        meta = {**meta, "storage": storage}
+        if storage == "npz":
+            with open(tmp / NPZ_FILE, "wb") as f:
+                np.savez(f, **arrays)
+        else:
+            _write_minari(tmp / MINARI_DIR, arrays, meta)
+        for name, write in (extra_files or {}).items():
+            write(tmp / name)
+        with open(tmp / META_FILE, "w") as f:
+            json.dump(meta, f, indent=1)
+        for path in tmp.rglob("*"):  # the data reach the disk before the folder gets its final name
+            if path.is_file():
+                with open(path, "rb") as f:
+                    os.fsync(f.fileno())
+        os.rename(tmp, final)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return final
+
+
+def validate_arrays(arrays: dict[str, np.ndarray], meta: dict[str, Any], where: str) -> None:
+    """Check the arrays against the spaces in ``meta``: keys, lengths, shapes, dtypes, finite values.
+
+    :param arrays: the per-transition arrays
+    :param meta: the dataset's metadata
+    :param where: the dataset's name, for the messages
+    :raises DatasetError: naming the first problem found
+    """
+    missing = [k for k in ARRAY_KEYS if k not in arrays]
+    if missing:
+        raise DatasetError(f"{where}: arrays {missing} are missing; a dataset holds {list(ARRAY_KEYS)}.")
+    obs_space, act_space = meta["observation_space"], meta["action_space"]
+    expected = {
+        "observations": (tuple(obs_space["shape"]), np.dtype(obs_space["dtype"])),
+        "next_observations": (tuple(obs_space["shape"]), np.dtype(obs_space["dtype"])),
+        "actions": (tuple(act_space["shape"]), np.dtype(act_space["dtype"])),
+        "rewards": ((), np.dtype(np.float32)),
+        "terminated": ((), np.dtype(bool)),
+        "truncated": ((), np.dtype(bool)),
+    }
+    n = len(arrays["rewards"])
+    if n == 0:
+        raise DatasetError(f"{where}: the dataset holds no transitions.")
+    for key, (shape, dtype) in expected.items():
+        array = arrays[key]
+        if array.shape != (n, *shape):
+            raise DatasetError(
+                f"{where}: {key} has shape {array.shape}, expected {(n, *shape)} from the spaces in {META_FILE}."
+            )
+        if array.dtype != dtype:
+            raise DatasetError(f"{where}: {key} has dtype {array.dtype}, expected {dtype} from the spaces.")
+        if dtype.kind == "f" and not np.all(np.isfinite(array)):
+            bad = int(np.flatnonzero(~np.isfinite(array).reshape(n, -1).all(axis=1))[0])
+            raise DatasetError(f"{where}: {key} holds non-finite values (first at transition {bad}).")
+
+
+def load_task_dataset(folder: str | os.PathLike) -> TaskDataset:
+    """Load and validate one task's dataset folder.
+
+    :param folder: a ``task_XX`` folder written by :func:`write_task_dataset`
+    :return: the dataset
+    :raises DatasetError: for a missing or damaged file, arrays that do not match the spaces, non-finite
+        values, or a checksum that does not match the metadata
+    """
+    folder = Path(folder)
+    meta_path = folder / META_FILE
+    if not meta_path.is_file():
+        raise DatasetError(f"{meta_path} is missing: {folder} is not a complete task dataset; collect it again.")
+    try:
+        meta = json.loads(meta_path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as error:
+        raise DatasetError(f"{meta_path} is not valid JSON ({error}): the file is damaged; collect again.") from None
+    if meta.get("format_version") != FORMAT_VERSION:
+        raise DatasetError(
+            f"{meta_path}: format version {meta.get('format_version')!r}, this sb3-dora reads {FORMAT_VERSION}."
+        )
+    storage = meta.get("storage")
+    if storage not in STORAGE_FORMATS:
+        raise DatasetError(f"{meta_path}: unknown storage {storage!r}, expected one of {STORAGE_FORMATS}.")
+    data_path = folder / (NPZ_FILE if storage == "npz" else MINARI_DIR)
+    if not data_path.exists():
+        raise DatasetError(f"{data_path} is missing: the dataset in {folder} is incomplete; collect it again.")
+    try:
+        if storage == "npz":
+            with np.load(data_path, allow_pickle=False) as npz:
+                arrays = {key: npz[key] for key in npz.files}
+        else:
+            arrays = _read_minari(data_path, meta)
+    except Exception as error:  # zipfile, h5py and numpy each raise their own kinds on damaged files
+        raise DatasetError(
+            f"{data_path} could not be read ({type(error).__name__}: {error}): the file is truncated or damaged; "
+            "collect this task again."
+        ) from None
+    validate_arrays(arrays, meta, where=str(folder))
+    if checksum(arrays) != meta["checksum"]:
+        raise DatasetError(f"{folder}: the arrays do not match the checksum in {META_FILE}: the data were altered.")
+    return TaskDataset(arrays=arrays, meta=meta, path=folder)
