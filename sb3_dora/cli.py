@@ -31,7 +31,9 @@ def _cmd_collect(args: argparse.Namespace) -> int:
         config=args.config,
         progress_bar=not args.no_progress,
     )
-    print(f"{len(folders)} task dataset(s) in {Path(args.out).resolve()}: inspect them with `sb3-dora inspect {args.out}`")
+    print(
+        f"{len(folders)} task dataset(s) in {Path(args.out).resolve()}: inspect them with `sb3-dora inspect {args.out}`"
+    )
     return 0
 
 
@@ -41,16 +43,22 @@ def _cmd_inspect(args: argparse.Namespace) -> int:
     tasks = load_task_datasets(args.dir)
     MultiTaskDataset(tasks)  # the cross-task checks: one family, distinct indices, same spaces
     first = tasks[0]
-    print(f"{Path(args.dir).resolve()}: {first.env_id}, {len(tasks)} task(s), storage {first.meta['storage']}, "
-          f"collected by {first.meta['collection'].get('algorithm', '?')}")
-    header = f"{'task':>4} {'log_scale':>9} {'multiplier':>10} {'transitions':>11} {'episodes':>8} " \
-             f"{'min return':>11} {'max return':>11}  checksum"
+    print(
+        f"{Path(args.dir).resolve()}: {first.env_id}, {len(tasks)} task(s), storage {first.meta['storage']}, "
+        f"collected by {first.meta['collection'].get('algorithm', '?')}"
+    )
+    header = (
+        f"{'task':>4} {'log_scale':>9} {'multiplier':>10} {'transitions':>11} {'episodes':>8} "
+        f"{'min return':>11} {'max return':>11}  checksum"
+    )
     print(header)
     for task in tasks:
         returns = task.meta["episode_returns"]
         low, high = (f"{min(returns):11.1f}", f"{max(returns):11.1f}") if returns else (f"{'-':>11}", f"{'-':>11}")
-        print(f"{task.task_index:>4} {task.meta['task']['log_scale']:>9.3f} {task.meta['task']['multiplier']:>10.3f} "
-              f"{len(task):>11} {len(returns):>8} {low} {high}  {checksum(task.arrays)[:16]}")
+        print(
+            f"{task.task_index:>4} {task.meta['task']['log_scale']:>9.3f} {task.meta['task']['multiplier']:>10.3f} "
+            f"{len(task):>11} {len(returns):>8} {low} {high}  {checksum(task.arrays)[:16]}"
+        )
     return 0
 
 
@@ -90,8 +98,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"sb3-dora {args.command}: error: {error}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
-        print(f"sb3-dora {args.command}: interrupted; finished tasks are kept, run the same command to go on.",
-              file=sys.stderr)
+        print(
+            f"sb3-dora {args.command}: interrupted; finished tasks are kept, run the same command to go on.",
+            file=sys.stderr,
+        )
         return 130
 
 

@@ -20,7 +20,11 @@ def default_config_path(name: str) -> Path:
     :param name: the file's stem, e.g. ``"sac"``
     :return: its path
     """
-    return Path(str(resources.files("sb3_dora.zoo_configs").joinpath(f"{name}.yml")))
+    try:
+        return Path(str(resources.files("sb3_dora.zoo_configs").joinpath(f"{name}.yml")))
+    except ModuleNotFoundError:
+        # Running from a checkout (the repository's sb3_dora/ shadows the installed package): use its copy.
+        return Path(__file__).resolve().parents[1] / "zoo_configs" / f"{name}.yml"
 
 
 def load_hyperparams(env_id: str, config: str | os.PathLike) -> dict[str, Any]:

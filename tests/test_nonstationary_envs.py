@@ -11,11 +11,11 @@ import mujoco
 import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env as gym_check_env
+from nonstationary_envs.dynamics import BodyMass, make_parameter
 from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
 import nonstationary_envs
 from nonstationary_envs import NonStationaryDynamics, task_set
-from nonstationary_envs.dynamics import BodyMass, make_parameter
 
 ENV_IDS = [
     "DoraCheetahGravity-v0",
@@ -66,7 +66,7 @@ def test_make_with_module_prefix_needs_no_import() -> None:
 
 def test_task_sets_ranges_and_stability() -> None:
     sets = {split: task_set("DoraCheetahGravity-v0", split) for split in nonstationary_envs.SPLITS}
-    for split, tasks in sets.items():
+    for tasks in sets.values():
         assert len(tasks) == 10
         assert [t["index"] for t in tasks] == list(range(10))
         for t in tasks:
@@ -90,7 +90,7 @@ def test_task_sets_ranges_and_stability() -> None:
 def test_fixed_task_and_info() -> None:
     env = gym.make("DoraCheetahDof-v0", split="train", task=4)
     expected = task_set("DoraCheetahDof-v0", "train")[4]
-    obs, info = env.reset(seed=3)
+    _, info = env.reset(seed=3)
     for _ in range(3):
         assert info["task"]["index"] == 4
         assert info["task"]["log_scale"] == expected.log_scale
@@ -98,10 +98,10 @@ def test_fixed_task_and_info() -> None:
         assert info["task"]["parameter"] == "dof_damping"
         assert info["task_changed"] is False
         info["task"]["index"] = 99  # a fresh copy: mutating it changes nothing
-        obs, *_, info = env.step(env.action_space.sample())
-    obs, info = env.reset(options={"task": 7})
+        *_, info = env.step(env.action_space.sample())
+    _, info = env.reset(options={"task": 7})
     assert info["task"]["index"] == 7
-    obs, info = env.reset(options={"log_scale": 1.7})
+    _, info = env.reset(options={"log_scale": 1.7})
     assert info["task"]["split"] == "custom" and info["task"]["multiplier"] == pytest.approx(1.5**1.7)
 
 
@@ -213,7 +213,9 @@ def test_register_a_new_family_in_a_few_lines() -> None:
     _, info = env.reset(seed=0)
     assert info["task"]["parameter"] == "body_mass:torso"
     default = gym.make("Hopper-v5").unwrapped.model.body_mass[1]
-    assert env.unwrapped.model.body_mass[1] == pytest.approx(default * task_set("TestHopperTorso-v0", "ood")[0].multiplier)
+    assert env.unwrapped.model.body_mass[1] == pytest.approx(
+        default * task_set("TestHopperTorso-v0", "ood")[0].multiplier
+    )
 
 
 @pytest.mark.parametrize(
@@ -247,7 +249,7 @@ def test_bad_parameter_and_multiplier() -> None:
     model = gym.make("Hopper-v5").unwrapped.model
     with pytest.raises(ValueError, match="allowed parameters"):
         make_parameter("friction", model)
-    with pytest.raises(ValueError, match="Unknown body 'head'.*'torso'"):
+    with pytest.raises(ValueError, match=r"Unknown body 'head'.*'torso'"):
         make_parameter("body_mass", model, body="head")
     with pytest.raises(ValueError, match="finite and positive"):
         make_parameter("gravity", model).apply(float("nan"))

@@ -11,6 +11,7 @@ written atomically when it is complete; a re-run skips finished tasks and collec
 
 from __future__ import annotations
 
+import copy
 import inspect
 import multiprocessing
 import os
@@ -119,7 +120,7 @@ def sac_hyperparams(hyperparams: dict[str, Any]) -> tuple[int, str, dict[str, An
     :return: ``n_timesteps``, the policy name and the remaining ``SAC`` keyword arguments
     :raises ValueError: for keys that collection does not support or that ``SAC`` does not take
     """
-    kwargs = dict(hyperparams)
+    kwargs = copy.deepcopy(hyperparams)  # SAC writes into policy_kwargs; the config must stay as it was read
     n_timesteps = int(float(kwargs.pop("n_timesteps")))
     policy = kwargs.pop("policy", "MlpPolicy")
     unsupported = [k for k in kwargs if k in _UNSUPPORTED_ZOO_KEYS]
@@ -226,8 +227,12 @@ def _check_finished(folder: Path, env_id: str, n_transitions: int, seed: int, hy
     import json
 
     meta = json.loads((folder / META_FILE).read_text())
-    before = {"env": meta["env_id"], "transitions": meta["collection"]["n_transitions"],
-              "seed": meta["collection"]["seed"], "hyperparameters": meta["collection"]["hyperparameters"]}
+    before = {
+        "env": meta["env_id"],
+        "transitions": meta["collection"]["n_transitions"],
+        "seed": meta["collection"]["seed"],
+        "hyperparameters": meta["collection"]["hyperparameters"],
+    }
     now = {"env": env_id, "transitions": n_transitions, "seed": seed, "hyperparameters": hyperparams}
     differ = {key: (before[key], now[key]) for key in now if before[key] != now[key]}
     if differ:
@@ -302,13 +307,23 @@ def collect(
         return list(folders.values())
 
     jobs = [
-        dict(env_id=env_id, task=k, out=str(out), n_transitions=n_transitions, seed=seed, hyperparams=hyperparams,
-             storage=storage)
+        dict(
+            env_id=env_id,
+            task=k,
+            out=str(out),
+            n_transitions=n_transitions,
+            seed=seed,
+            hyperparams=hyperparams,
+            storage=storage,
+        )
         for k in todo
     ]
     bar = tqdm(
-        total=len(todo) * n_transitions, unit="transition", desc=f"collect {len(todo)} task(s)",
-        disable=not progress_bar, smoothing=0.05,
+        total=len(todo) * n_transitions,
+        unit="transition",
+        desc=f"collect {len(todo)} task(s)",
+        disable=not progress_bar,
+        smoothing=0.05,
     )
     with bar:
         if int(n_jobs) == 1:

@@ -70,9 +70,7 @@ def space_to_dict(space: gym.Space) -> dict[str, Any]:
 def space_from_dict(spec: dict[str, Any]) -> gym.spaces.Box:
     """:return: the Box space described by :func:`space_to_dict`."""
     dtype = np.dtype(spec["dtype"])
-    return gym.spaces.Box(
-        low=np.array(spec["low"], dtype=dtype), high=np.array(spec["high"], dtype=dtype), dtype=dtype
-    )
+    return gym.spaces.Box(low=np.array(spec["low"], dtype=dtype), high=np.array(spec["high"], dtype=dtype), dtype=dtype)
 
 
 def checksum(arrays: dict[str, np.ndarray]) -> str:
@@ -231,20 +229,19 @@ def _write_minari(folder: Path, arrays: dict[str, np.ndarray], meta: dict[str, A
     )
 
 
-def _read_minari(folder: Path, meta: dict[str, Any]) -> dict[str, np.ndarray]:
+def _read_minari(folder: Path) -> dict[str, np.ndarray]:
     from minari import MinariDataset
 
     dataset = MinariDataset(folder.resolve())
     episodes = list(dataset.iterate_episodes())
-    obs_dtype = np.dtype(meta["observation_space"]["dtype"])
-    act_dtype = np.dtype(meta["action_space"]["dtype"])
+    # No dtype conversion: a dtype that differs from the spaces must reach validate_arrays.
     return {
-        "observations": np.concatenate([e.observations[:-1] for e in episodes]).astype(obs_dtype, copy=False),
-        "actions": np.concatenate([e.actions for e in episodes]).astype(act_dtype, copy=False),
-        "rewards": np.concatenate([e.rewards for e in episodes]).astype(np.float32, copy=False),
-        "next_observations": np.concatenate([e.observations[1:] for e in episodes]).astype(obs_dtype, copy=False),
-        "terminated": np.concatenate([e.terminations for e in episodes]).astype(bool, copy=False),
-        "truncated": np.concatenate([e.truncations for e in episodes]).astype(bool, copy=False),
+        "observations": np.concatenate([e.observations[:-1] for e in episodes]),
+        "actions": np.concatenate([e.actions for e in episodes]),
+        "rewards": np.concatenate([e.rewards for e in episodes]),
+        "next_observations": np.concatenate([e.observations[1:] for e in episodes]),
+        "terminated": np.concatenate([e.terminations for e in episodes]),
+        "truncated": np.concatenate([e.truncations for e in episodes]),
     }
 
 
@@ -364,7 +361,7 @@ def load_task_dataset(folder: str | os.PathLike) -> TaskDataset:
             with np.load(data_path, allow_pickle=False) as npz:
                 arrays = {key: npz[key] for key in npz.files}
         else:
-            arrays = _read_minari(data_path, meta)
+            arrays = _read_minari(data_path)
     except Exception as error:  # zipfile, h5py and numpy each raise their own kinds on damaged files
         raise DatasetError(
             f"{data_path} could not be read ({type(error).__name__}: {error}): the file is truncated or damaged; "

@@ -162,6 +162,4 @@ def make_nonstationary_env(
     :return: the wrapped env
     """
     base = gym.make(base_env_id, render_mode=render_mode, **base_kwargs).unwrapped
-    return NonStationaryDynamics(
-        base, parameter, parameter_kwargs, split=split, task=task, change_every=change_every
-    )
+    return NonStationaryDynamics(base, parameter, parameter_kwargs, split=split, task=task, change_every=change_every)

@@ -1,0 +1,93 @@
+"""Shared fixtures: tiny datasets made by the tests themselves."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from sb3_dora.data.storage import TaskDataset, build_meta
+
+#: A SAC config small enough to collect a few hundred transitions in seconds.
+TINY_SAC_YAML = """
+DoraPendulumGravity-v0:
+  n_timesteps: 300
+  policy: 'MlpPolicy'
+  learning_starts: 100
+  batch_size: 32
+  buffer_size: 1000
+  policy_kwargs:
+    net_arch: [32, 32]
+"""
+
+OBS_SPACE = gym.spaces.Box(-np.inf, np.inf, (2,), np.float64)
+ACT_SPACE = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+
+
+def synthetic_arrays(episode_lengths: list[int], finished: list[bool], base: float = 0.0) -> dict[str, np.ndarray]:
+    """Transitions whose values name their position: s_t = (base + t, base + 100 + t), a_t = -(base + t + 1).
+
+    Within an episode s'_t = s_{t+1}; an episode's last next state is s_t + 0.5.
+    """
+    n = sum(episode_lengths)
+    t = np.arange(n, dtype=np.float64) + base
+    ends = np.cumsum(episode_lengths) - 1
+    terminated = np.zeros(n, dtype=bool)
+    terminated[[e for e, f in zip(ends, finished, strict=True) if f]] = True
+    next_t = t + 1
+    next_t[ends] = t[ends] + 0.5
+    return {
+        "observations": np.stack([t, t + 100], axis=1),
+        "actions": (-(t + 1))[:, None].astype(np.float32),
+        "rewards": np.ones(n, dtype=np.float32),
+        "next_observations": np.stack([next_t, next_t + 100], axis=1),
+        "terminated": terminated,
+        "truncated": np.zeros(n, dtype=bool),
+    }
+
+
+def synthetic_task(
+    index: int,
+    episode_lengths: list[int],
+    finished: list[bool],
+    env_id: str = "DoraPendulumGravity-v0",
+    base: float = 0.0,
+) -> TaskDataset:
+    """A task dataset built in memory from :func:`synthetic_arrays`."""
+    arrays = synthetic_arrays(episode_lengths, finished, base)
+    task = {
+        "index": index,
+        "split": "train",
+        "log_scale": 0.1 * index,
+        "multiplier": 1.5 ** (0.1 * index),
+        "parameter": "gravity",
+    }
+    meta = build_meta(
+        arrays,
+        env_id,
+        {"split": "train", "task": index},
+        task,
+        OBS_SPACE,
+        ACT_SPACE,
+        {"algorithm": "synthetic", "seed": 0, "n_transitions": len(arrays["rewards"])},
+    )
+    return TaskDataset(arrays=arrays, meta=meta)
+
+
+@pytest.fixture(scope="session")
+def tiny_sac_config(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    path = tmp_path_factory.mktemp("config") / "sac.yml"
+    path.write_text(TINY_SAC_YAML)
+    return path
+
+
+@pytest.fixture(scope="session")
+def collected(tmp_path_factory: pytest.TempPathFactory, tiny_sac_config: Path) -> Path:
+    """Two Pendulum-gravity tasks of 300 SAC transitions each, in Minari storage."""
+    from sb3_dora.data.collect import collect
+
+    out = tmp_path_factory.mktemp("collected")
+    collect("DoraPendulumGravity-v0", out, tasks=[0, 1], config=tiny_sac_config, progress_bar=False)
+    return out

@@ -1,0 +1,47 @@
+"""The sb3-dora command line: inspect's table and its exit code on invalid data."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import pytest
+
+from sb3_dora.cli import main
+from sb3_dora.data import load_task_datasets
+from sb3_dora.data.storage import checksum
+
+
+def test_inspect_prints_a_row_per_task(collected: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["inspect", str(collected)]) == 0
+    out = capsys.readouterr().out
+    assert "DoraPendulumGravity-v0, 2 task(s), storage minari, collected by SAC" in out
+    rows = [line.split() for line in out.splitlines()[2:]]
+    for row, task in zip(rows, load_task_datasets(collected), strict=True):
+        returns = task.meta["episode_returns"]
+        assert int(row[0]) == task.task_index
+        assert float(row[2]) == pytest.approx(task.meta["task"]["multiplier"], abs=1e-3)
+        assert int(row[3]) == 300 and int(row[4]) == len(returns)
+        assert float(row[5]) == pytest.approx(min(returns), abs=0.1)
+        assert float(row[6]) == pytest.approx(max(returns), abs=0.1)
+        assert row[7] == checksum(task.arrays)[:16]
+
+
+def test_inspect_fails_with_a_clear_message(
+    collected: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert main(["inspect", str(tmp_path)]) == 1
+    assert "holds no task dataset" in capsys.readouterr().err
+    broken = tmp_path / "broken"
+    shutil.copytree(collected, broken)
+    data = broken / "task_01" / "minari" / "main_data.hdf5"
+    data.write_bytes(data.read_bytes()[:1000])
+    assert main(["inspect", str(broken)]) == 1
+    err = capsys.readouterr().err
+    assert "sb3-dora inspect: error:" in err and "task_01" in err and "truncated or damaged" in err
+
+
+def test_collect_rejects_bad_task_lists(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit):
+        main(["collect", "--env", "DoraPendulumGravity-v0", "--out", "x", "--tasks", "a,b"])
+    assert "expected task indices such as 0,1,2" in capsys.readouterr().err
