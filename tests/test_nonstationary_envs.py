@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
 import warnings
+from pathlib import Path
 
 import gymnasium as gym
 import mujoco
@@ -260,3 +262,12 @@ def test_bad_parameter_and_multiplier() -> None:
     with pytest.raises(ValueError, match="allowed splits"):
         task_set("DoraCheetahGravity-v0", "validation")
     assert mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "torso") == 1
+
+
+def test_readme_examples_run() -> None:
+    readme = (Path(__file__).parents[1] / "nonstationary_envs" / "README.md").read_text()
+    blocks = re.findall(r"```python\n(.*?)```", readme, flags=re.S)
+    assert len(blocks) == 2
+    for block in blocks:  # the usage lines and the new-family example, exactly as documented
+        exec(compile(block, "nonstationary_envs/README.md", "exec"), {})
+    assert "MyHopperTorso-v0" in nonstationary_envs.FAMILIES
