@@ -93,6 +93,31 @@ class TransitionRecorder(gym.Wrapper):
         return {key: array[: self.size] for key, array in self.arrays.items()}
 
 
+def record_rollouts(
+    env: gym.Env,
+    n_transitions: int,
+    policy: Callable[[np.ndarray], np.ndarray] | None = None,
+    seed: int = 0,
+) -> dict[str, np.ndarray]:
+    """Run a policy in an env and record ``n_transitions`` transitions, resetting at each episode end.
+
+    :param env: the env (e.g. ``gymnasium.make(ID, split="iid", task=k)``)
+    :param n_transitions: transitions to record
+    :param policy: maps an observation to an action; default uniformly random actions
+    :param seed: seeds the env and the random actions
+    :return: the per-transition arrays, as a task dataset stores them
+    """
+    recorder = TransitionRecorder(env, n_transitions)
+    recorder.action_space.seed(seed)
+    obs, _ = recorder.reset(seed=seed)
+    while recorder.size < n_transitions:
+        action = recorder.action_space.sample() if policy is None else policy(obs)
+        obs, _, terminated, truncated, _ = recorder.step(action)
+        if terminated or truncated:
+            obs, _ = recorder.reset()
+    return {key: array.copy() for key, array in recorder.recorded().items()}
+
+
 class _ReportProgress(BaseCallback):
     """Report the number of new env steps to ``report`` every ``every`` steps."""
 
