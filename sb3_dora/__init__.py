@@ -5,5 +5,9 @@ Importing it registers the ``nonstationary_envs`` environments with Gymnasium.
 """
 
 import nonstationary_envs  # noqa: F401  (registers the Dora* env ids)
+from sb3_dora.dora import DORA, DoraPolicy
+from sb3_dora.encoders import ContextEncoder, DoraEncoder
 
 __version__ = "0.1.0"
+
+__all__ = ["DORA", "ContextEncoder", "DoraEncoder", "DoraPolicy", "__version__"]

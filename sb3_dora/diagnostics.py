@@ -22,7 +22,7 @@ def linear_probe_r2(z: np.ndarray, target: np.ndarray, train_fraction: float = 0
     if len(z) != len(target) or len(z) < 4:
         raise ValueError(f"Need as many z as targets, at least 4; got {len(z)} and {len(target)}.")
     order = np.random.default_rng(seed).permutation(len(z))
-    n_fit = int(round(train_fraction * len(z)))
+    n_fit = round(train_fraction * len(z))
     fit, held_out = order[:n_fit], order[n_fit:]
     design = np.column_stack([z, np.ones(len(z))])
     coef, *_ = np.linalg.lstsq(design[fit], target[fit], rcond=None)

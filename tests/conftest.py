@@ -91,3 +91,47 @@ def collected(tmp_path_factory: pytest.TempPathFactory, tiny_sac_config: Path) -
     out = tmp_path_factory.mktemp("collected")
     collect("DoraPendulumGravity-v0", out, tasks=[0, 1], config=tiny_sac_config, progress_bar=False)
     return out
+
+
+#: Uniformly random behaviour (learning_starts = n_timesteps): the fastest data that still shows the dynamics.
+RANDOM_SAC_YAML = """
+DoraPendulumGravity-v0:
+  n_timesteps: 1000
+  policy: 'MlpPolicy'
+  learning_starts: 1000
+  policy_kwargs:
+    net_arch: [16]
+"""
+
+
+@pytest.fixture(scope="session")
+def random_collected(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Four Pendulum-gravity training tasks of 1000 random-action transitions each, collected by `collect`."""
+    from sb3_dora.data.collect import collect
+
+    config = tmp_path_factory.mktemp("config") / "random.yml"
+    config.write_text(RANDOM_SAC_YAML)
+    out = tmp_path_factory.mktemp("random_collected")
+    collect("DoraPendulumGravity-v0", out, tasks=[0, 1, 2, 3], config=config, storage="npz", progress_bar=False)
+    return out
+
+
+#: A DORA small enough to train in seconds on a CPU.
+TINY_DORA = dict(
+    encoder_steps=300,
+    encoder_batch_size=128,
+    encoder_lr=3e-3,
+    batch_size=64,
+    cql_n_actions=4,
+    policy_kwargs=dict(net_arch=[32, 32]),
+    seed=0,
+    device="cpu",
+)
+
+
+@pytest.fixture(scope="session")
+def trained_dora(random_collected: Path):
+    """A DORA trained on :func:`random_collected`: 300 encoder steps, then 50 CQL steps."""
+    from sb3_dora import DORA
+
+    return DORA(dataset=random_collected, **TINY_DORA).learn(50)

@@ -1,0 +1,510 @@
+"""DORA: debiased offline representation learning for fast online adaptation (ICML 2024), as an SB3 algorithm.
+
+Training is offline and in two stages (paper, Algorithm 1):
+
+1. the context encoder is trained for ``encoder_steps`` on H-windows (a task drawn uniformly, then a window
+   uniformly within it) with its representation loss, ``L_dist + beta * L_debias`` for :class:`DoraEncoder`;
+2. the encoder is frozen, every transition is labelled once with ``z_t`` (window ending at ``s_t``) and
+   ``z_{t+1}`` (window ending at ``s_{t+1}``) in one batched pass, and ``total_timesteps`` gradient steps of
+   contextual CQL train the actor on ``[s, z]`` and the critics on ``[s, z, a]``.
+
+Contextual CQL follows SPEC 5 (the hyperparameters of OfflineRL-Kit's CQL) and reads top to bottom in
+:meth:`DORA._cql_step`. Where it differs from OfflineRL-Kit:
+
+- the CQL penalty's logsumexp runs over all ``3 * cql_n_actions`` sampled actions of each state (random, current
+  policy at ``s``, current policy at ``s'``); OfflineRL-Kit's, as the DORA authors ran it, covers 3 values;
+- the twin critics are one fused network (a batched matmul per layer) and the ``cql_n_actions`` policy samples
+  share one actor forward pass per state: the same maths, fewer passes;
+- the critics' parameters are frozen during the actor's backward pass (OfflineRL-Kit computes and discards
+  those gradients).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from typing import Any, ClassVar, TypeVar
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList, ConvertCallback
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback
+from stable_baselines3.common.utils import configure_logger, polyak_update
+from tqdm.auto import tqdm
+
+from sb3_dora.data.dataset import MultiTaskDataset
+from sb3_dora.dora.policies import DoraPolicy, DoraState
+from sb3_dora.encoders.dora import DoraEncoder
+
+SelfDORA = TypeVar("SelfDORA", bound="DORA")
+
+#: Transitions labelled with z per batched encoder pass (bounded memory for large datasets).
+LABEL_CHUNK = 8192
+
+
+class _GradientStepProgressBar(BaseCallback):
+    """A progress bar over gradient steps: SB3's counts env steps through the training env, which DORA lacks."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.bar: tqdm | None = None
+
+    def _on_step(self) -> bool:
+        if self.bar is None:  # opened at the first CQL step, after the encoder stage's own bar
+            self.bar = tqdm(
+                total=self.locals["total_timesteps"] - self.model.num_timesteps + 1, desc="CQL", unit="step"
+            )
+        self.bar.update(1)
+        return True
+
+    def _on_training_end(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+class DORA(BaseAlgorithm):
+    """DORA, trained offline from one dataset per training task.
+
+    :param policy: ``"MlpPolicy"`` or a :class:`DoraPolicy` subclass
+    :param env: optional: only its spaces are used (they must match the dataset's), and it is the default env of
+        evaluation callbacks
+    :param dataset: a folder written by ``sb3-dora collect``, or a :class:`~sb3_dora.data.MultiTaskDataset`
+        (not needed to load a saved model or to predict)
+    :param history_len: ``H``, transitions in the context window (paper: 8)
+    :param latent_dim: size of ``z`` (paper: 2)
+    :param beta: weight of the debias loss (paper Table 4: 0.2 for Cheetah- and Hopper-gravity, else 1.0)
+    :param distortion_alpha: kernel width ``alpha`` of the distortion loss (not given by the paper)
+    :param ema_lambda: rate ``lambda`` of the moving-average task representations (not given by the paper)
+    :param latent_std: fixed standard deviation of ``p_phi(z | tau)`` (scales the debias KL)
+    :param encoder_lr: Adam learning rate of the encoder (paper: 3e-4)
+    :param encoder_batch_size: windows per encoder step (paper: 256)
+    :param encoder_steps: encoder gradient steps, run once by the first ``learn`` (paper: 2,000,000; 400,000
+        for Pendulum-gravity)
+    :param actor_lr: Adam learning rate of the actor (OfflineRL-Kit CQL: 1e-4)
+    :param critic_lr: Adam learning rate of the critics (3e-4)
+    :param ent_coef_lr: Adam learning rate of the entropy coefficient (1e-4)
+    :param batch_size: transitions per CQL step (256)
+    :param gamma: discount factor (0.99)
+    :param tau: soft update rate of the target critics (0.005)
+    :param cql_weight: weight of the CQL penalty (5.0)
+    :param cql_temperature: temperature of its logsumexp (1.0)
+    :param cql_n_actions: actions sampled per state and per kind (random, pi(s), pi(s')) (10)
+    :param target_entropy: target of the automatic entropy coefficient, ``"auto"`` for ``-|A|``
+    :param critic_task_mean_noise: the authors' code variant (off by default, None): condition the critics on
+        the per-task mean ``z`` plus Gaussian noise of this standard deviation (authors: 0.005) instead of the
+        transition's own ``z``
+    :param policy_kwargs: keyword arguments of the policy: ``net_arch``, ``activation_fn``, ``n_critics``,
+        ``context_encoder_class``, ``context_encoder_kwargs``
+    :param tensorboard_log: folder of TensorBoard logs, or None
+    :param verbose: 0 silent, 1 info
+    :param seed: seed of torch, numpy and the dataset sampling
+    :param device: ``"auto"`` uses a GPU when there is one
+    :param _init_setup_model: build the networks now (False when loading)
+    """
+
+    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpPolicy": DoraPolicy}
+    policy: DoraPolicy
+
+    def __init__(
+        self,
+        policy: str | type[DoraPolicy] = "MlpPolicy",
+        env: GymEnv | str | None = None,
+        dataset: str | os.PathLike | MultiTaskDataset | None = None,
+        history_len: int = 8,
+        latent_dim: int = 2,
+        beta: float = 1.0,
+        distortion_alpha: float = 0.1,
+        ema_lambda: float = 0.1,
+        latent_std: float = 0.5,
+        encoder_lr: float = 3e-4,
+        encoder_batch_size: int = 256,
+        encoder_steps: int = 2_000_000,
+        actor_lr: float = 1e-4,
+        critic_lr: float = 3e-4,
+        ent_coef_lr: float = 1e-4,
+        batch_size: int = 256,
+        gamma: float = 0.99,
+        tau: float = 0.005,
+        cql_weight: float = 5.0,
+        cql_temperature: float = 1.0,
+        cql_n_actions: int = 10,
+        target_entropy: str | float = "auto",
+        critic_task_mean_noise: float | None = None,
+        policy_kwargs: dict[str, Any] | None = None,
+        tensorboard_log: str | None = None,
+        verbose: int = 0,
+        seed: int | None = None,
+        device: th.device | str = "auto",
+        _init_setup_model: bool = True,
+    ) -> None:
+        super().__init__(
+            policy,
+            env,
+            learning_rate=critic_lr,
+            policy_kwargs=policy_kwargs,
+            tensorboard_log=tensorboard_log,
+            verbose=verbose,
+            device=device,
+            seed=seed,
+            supported_action_spaces=(spaces.Box,),
+        )
+        self.history_len = int(history_len)
+        self.latent_dim = int(latent_dim)
+        self.beta = beta
+        self.distortion_alpha = distortion_alpha
+        self.ema_lambda = ema_lambda
+        self.latent_std = latent_std
+        self.encoder_lr = encoder_lr
+        self.encoder_batch_size = int(encoder_batch_size)
+        self.encoder_steps = int(encoder_steps)
+        self.actor_lr = actor_lr
+        self.critic_lr = critic_lr
+        self.ent_coef_lr = ent_coef_lr
+        self.batch_size = int(batch_size)
+        self.gamma = gamma
+        self.tau = tau
+        self.cql_weight = cql_weight
+        self.cql_temperature = cql_temperature
+        self.cql_n_actions = int(cql_n_actions)
+        self.target_entropy = target_entropy
+        self.critic_task_mean_noise = critic_task_mean_noise
+        self.encoder_trained = False
+        self.dataset: MultiTaskDataset | None = None
+        self._labels: dict[str, th.Tensor] | None = None
+        if not _init_setup_model:
+            return  # DORA.load fills in the rest
+        if dataset is not None:
+            self.set_dataset(dataset)
+        elif self.env is None:
+            raise ValueError("DORA needs a dataset (a folder written by `sb3-dora collect`) or at least an env.")
+        self._setup_model()
+
+    # ----------------------------------------------------------------------------------------------- setup
+
+    def set_dataset(self, dataset: str | os.PathLike | MultiTaskDataset) -> None:
+        """Attach the offline data (also after :meth:`load`, to train further).
+
+        :param dataset: a collected folder or a :class:`MultiTaskDataset`
+        :raises ValueError: if its spaces differ from the env's or the model's
+        """
+        if isinstance(dataset, MultiTaskDataset):
+            if dataset.history_len != self.history_len:
+                dataset = MultiTaskDataset(dataset.tasks, history_len=self.history_len)
+        else:
+            dataset = MultiTaskDataset.load(dataset, history_len=self.history_len)
+        for name in ("observation_space", "action_space"):
+            ours = getattr(self, name, None)
+            theirs = getattr(dataset, name)
+            if ours is not None and ours != theirs:
+                source = "env" if self.env is not None else "model"
+                raise ValueError(
+                    f"The dataset's {name} {theirs} differs from the {source}'s {ours}: the data come from "
+                    f"{dataset.env_id}; use an env and data of the same family."
+                )
+        self.observation_space = dataset.observation_space
+        self.action_space = dataset.action_space
+        self.dataset = dataset
+        self._labels = None
+
+    def _setup_model(self) -> None:
+        self.set_random_seed(self.seed)
+        self._rng = np.random.default_rng(self.seed)
+        policy_kwargs = dict(self.policy_kwargs)
+        encoder_class = policy_kwargs.get("context_encoder_class", DoraEncoder)
+        if isinstance(encoder_class, type) and issubclass(encoder_class, DoraEncoder):
+            # DORA's own hyperparameters reach its encoder unless the user set them there.
+            encoder_kwargs = dict(policy_kwargs.get("context_encoder_kwargs") or {})
+            for key, value in (
+                ("beta", self.beta),
+                ("alpha", self.distortion_alpha),
+                ("ema_lambda", self.ema_lambda),
+                ("latent_std", self.latent_std),
+            ):
+                encoder_kwargs.setdefault(key, value)
+            policy_kwargs["context_encoder_kwargs"] = encoder_kwargs
+        self.policy = self.policy_class(
+            self.observation_space,
+            self.action_space,
+            history_len=self.history_len,
+            latent_dim=self.latent_dim,
+            **policy_kwargs,
+        ).to(self.device)
+        self.encoder_optimizer = th.optim.Adam(self.policy.context_encoder.parameters(), lr=self.encoder_lr)
+        self.actor_optimizer = th.optim.Adam(self.policy.actor.parameters(), lr=self.actor_lr)
+        self.critic_optimizer = th.optim.Adam(self.policy.critic.parameters(), lr=self.critic_lr)
+        self.log_ent_coef = th.zeros(1, device=self.device, requires_grad=True)
+        self.ent_coef_optimizer = th.optim.Adam([self.log_ent_coef], lr=self.ent_coef_lr)
+        act_dim = int(np.prod(self.action_space.shape))
+        self._target_entropy = -float(act_dim) if self.target_entropy == "auto" else float(self.target_entropy)
+
+    def _excluded_save_params(self) -> list[str]:
+        return [*super()._excluded_save_params(), "dataset", "_labels", "_rng"]
+
+    def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
+        optimizers = ["encoder_optimizer", "actor_optimizer", "critic_optimizer", "ent_coef_optimizer"]
+        return ["policy", *optimizers], ["log_ent_coef"]
+
+    def _init_callback(self, callback: MaybeCallback, progress_bar: bool = False) -> BaseCallback:
+        if isinstance(callback, list):
+            callback = CallbackList(callback)
+        if not isinstance(callback, BaseCallback):
+            callback = ConvertCallback(callback)
+        if progress_bar:
+            callback = CallbackList([callback, _GradientStepProgressBar()])
+        callback.init_callback(self)
+        return callback
+
+    def _setup_offline_learn(
+        self,
+        total_timesteps: int,
+        callback: MaybeCallback,
+        reset_num_timesteps: bool,
+        tb_log_name: str,
+        progress_bar: bool,
+    ) -> tuple[int, BaseCallback]:
+        # BaseAlgorithm._setup_learn resets the env to start collecting; offline, nothing is collected.
+        self.start_time = time.time_ns()
+        if reset_num_timesteps:
+            self.num_timesteps = 0
+        else:
+            total_timesteps += self.num_timesteps
+        self._total_timesteps = total_timesteps
+        self._num_timesteps_at_start = self.num_timesteps
+        if not self._custom_logger:
+            self._logger = configure_logger(self.verbose, self.tensorboard_log, tb_log_name, reset_num_timesteps)
+        return total_timesteps, self._init_callback(callback, progress_bar)
+
+    # -------------------------------------------------------------------------------------------- learning
+
+    def learn(
+        self: SelfDORA,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        log_interval: int = 1000,
+        tb_log_name: str = "DORA",
+        reset_num_timesteps: bool = True,
+        progress_bar: bool = False,
+    ) -> SelfDORA:
+        """Train the encoder (once, ``encoder_steps``), freeze it, label the data, then run CQL.
+
+        :param total_timesteps: CQL gradient steps (``num_timesteps`` counts them)
+        :param callback: SB3 callback(s), called after every CQL gradient step
+        :param log_interval: gradient steps between two dumps of the logged losses
+        :param tb_log_name: the TensorBoard run's name
+        :param reset_num_timesteps: start the step count at zero
+        :param progress_bar: show progress bars for both stages
+        :return: the trained model
+        :raises ValueError: without a dataset; FloatingPointError when a loss becomes NaN or infinite
+        """
+        if self.dataset is None:
+            raise ValueError("No dataset: pass dataset= to DORA(...) or call model.set_dataset(path) first.")
+        total_timesteps, callback = self._setup_offline_learn(
+            total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar
+        )
+        callback.on_training_start(locals(), globals())
+        if not self.encoder_trained:
+            self.train_encoder(self.encoder_steps, log_interval=log_interval, progress_bar=progress_bar)
+        if self._labels is None:
+            self._labels = self._label_transitions()
+        sums: dict[str, th.Tensor] = {}
+        steps_since_dump = 0
+        while self.num_timesteps < total_timesteps:
+            logs = self._cql_step(self._labels)
+            self.num_timesteps += 1
+            self._n_updates += 1
+            for key, value in logs.items():
+                sums[key] = sums.get(key, 0.0) + value
+            steps_since_dump += 1
+            callback.update_locals(locals())
+            if not callback.on_step():
+                break
+            if log_interval > 0 and self.num_timesteps % log_interval == 0:
+                self._dump(sums, steps_since_dump, "train")
+                sums, steps_since_dump = {}, 0
+        if steps_since_dump:
+            self._dump(sums, steps_since_dump, "train")
+        callback.on_training_end()
+        return self
+
+    def _dump(self, sums: dict[str, th.Tensor], n: int, prefix: str, step: int | None = None) -> None:
+        for key, total in sums.items():
+            self.logger.record(f"{prefix}/{key}", float(total) / n)
+        self.logger.record(f"{prefix}/n_updates", self._n_updates if prefix == "train" else step)
+        self.logger.dump(step=self.num_timesteps if step is None else step)
+
+    @staticmethod
+    def _check_finite(logs: dict[str, th.Tensor], stage: str, step: int) -> None:
+        values = th.stack([v.reshape(()) for v in logs.values()])
+        if not bool(th.isfinite(values).all()):
+            bad = {k: float(v) for k, v in logs.items() if not math.isfinite(float(v))}
+            raise FloatingPointError(
+                f"{stage} step {step}: the loss became non-finite ({bad}); lower the learning rate or check the data."
+            )
+
+    def train_encoder(self, steps: int, log_interval: int = 1000, progress_bar: bool = False) -> None:
+        """Stage 1: train the context encoder with its representation loss, then freeze it.
+
+        :param steps: gradient steps
+        :param log_interval: steps between two dumps of the encoder losses (``encoder/...``)
+        :param progress_bar: show a progress bar
+        """
+        dataset = self.dataset
+        if dataset is None:
+            raise ValueError("No dataset: pass dataset= to DORA(...) or call model.set_dataset(path) first.")
+        if not hasattr(self, "_logger"):  # called on its own, outside learn
+            self._logger = configure_logger(self.verbose, self.tensorboard_log, "DORA", True)
+        encoder = self.policy.context_encoder
+        encoder.setup_tasks(dataset.n_tasks)
+        encoder.train(True)
+        sums: dict[str, th.Tensor] = {}
+        n = 0
+        for step in tqdm(range(1, steps + 1), desc="encoder", unit="step", disable=not progress_bar):
+            windows, task_ids = dataset.sample_windows(self.encoder_batch_size, self._rng)
+            loss, logs = encoder.representation_loss(
+                th.as_tensor(windows, device=self.device), th.as_tensor(task_ids, device=self.device)
+            )
+            self._check_finite({"loss": loss.detach(), **logs}, "encoder", step)
+            self.encoder_optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            self.encoder_optimizer.step()
+            for key, value in logs.items():
+                sums[key] = sums.get(key, 0.0) + value
+            n += 1
+            if (log_interval > 0 and step % log_interval == 0) or step == steps:
+                self._dump(sums, n, "encoder", step=step)
+                sums, n = {}, 0
+        encoder.train(False)
+        encoder.requires_grad_(False)
+        self.encoder_trained = True
+        self._labels = None
+
+    @th.no_grad()
+    def _label_transitions(self) -> dict[str, th.Tensor]:
+        """Label every transition with ``z_t`` and ``z_{t+1}`` in batched passes of the frozen encoder."""
+        data = self.dataset
+        encoder = self.policy.context_encoder
+        device = self.device
+        z, z_next = [], []
+        for start in range(0, len(data), LABEL_CHUNK):
+            t = np.arange(start, min(start + LABEL_CHUNK, len(data)))
+            z.append(encoder(th.as_tensor(data.windows(t), device=device)))
+            z_next.append(encoder(th.as_tensor(data.next_windows(t), device=device)))
+        labels = {
+            "observations": th.as_tensor(data.observations, device=device),
+            "actions": th.as_tensor(self.policy.scale_action(data.actions), device=device, dtype=th.float32),
+            "rewards": th.as_tensor(data.rewards, device=device),
+            "next_observations": th.as_tensor(data.next_observations, device=device),
+            "terminated": th.as_tensor(data.terminated, device=device, dtype=th.float32),
+            "z": th.cat(z),
+            "z_next": th.cat(z_next),
+            "task_ids": th.as_tensor(data.task_ids, device=device),
+        }
+        if self.critic_task_mean_noise is not None:
+            counts = th.bincount(labels["task_ids"], minlength=data.n_tasks).clamp(min=1)[:, None]
+            labels["task_mean_z"] = (
+                th.zeros(data.n_tasks, self.latent_dim, device=device).index_add_(0, labels["task_ids"], labels["z"])
+                / counts
+            )
+        return labels
+
+    def _critic_context(self, labels: dict[str, th.Tensor], idx: th.Tensor, key: str) -> th.Tensor:
+        if self.critic_task_mean_noise is None:
+            return labels[key][idx]
+        mean = labels["task_mean_z"][labels["task_ids"][idx]]
+        return mean + self.critic_task_mean_noise * th.randn_like(mean)
+
+    def _cql_step(self, labels: dict[str, th.Tensor]) -> dict[str, th.Tensor]:
+        """Stage 2: one gradient step of contextual CQL (SPEC 5) on a batch of labelled transitions."""
+        policy, n_act = self.policy, self.cql_n_actions
+        idx = th.as_tensor(self._rng.integers(len(self.dataset), size=self.batch_size), device=self.device)
+        obs, actions = labels["observations"][idx], labels["actions"][idx]
+        rewards, next_obs = labels["rewards"][idx], labels["next_observations"][idx]
+        not_done = 1.0 - labels["terminated"][idx]
+        actor_in = th.cat([obs, labels["z"][idx]], dim=-1)  # [s, z]
+        next_actor_in = th.cat([next_obs, labels["z_next"][idx]], dim=-1)  # [s', z']
+        critic_ctx = th.cat([obs, self._critic_context(labels, idx, "z")], dim=-1)
+        next_critic_ctx = th.cat([next_obs, self._critic_context(labels, idx, "z_next")], dim=-1)
+
+        # Actor: minimise E[alpha * log pi(a|s,z) - min_k Q_k(s,z,a)], a ~ pi; the critics are held fixed.
+        ent_coef = self.log_ent_coef.detach().exp()
+        pi_actions, pi_log_prob = policy.actor.sample(actor_in)
+        policy.critic.requires_grad_(False)
+        q_pi = policy.critic(th.cat([critic_ctx, pi_actions], dim=-1)).min(dim=0).values
+        policy.critic.requires_grad_(True)
+        actor_loss = (ent_coef * pi_log_prob - q_pi).mean()
+        self.actor_optimizer.zero_grad(set_to_none=True)
+        actor_loss.backward()
+        self.actor_optimizer.step()
+
+        # Automatic entropy coefficient: drive the policy's entropy towards the target -|A|.
+        ent_coef_loss = -(self.log_ent_coef * (pi_log_prob.detach() + self._target_entropy)).mean()
+        self.ent_coef_optimizer.zero_grad(set_to_none=True)
+        ent_coef_loss.backward()
+        self.ent_coef_optimizer.step()
+
+        with th.no_grad():
+            # Deterministic backup: y = r + gamma (1 - d) min_k Q'_k(s', z', a'), a' ~ pi(.|s', z'), no entropy term.
+            next_actions = policy.actor.sample(next_actor_in)[0]
+            next_q = policy.critic_target(th.cat([next_critic_ctx, next_actions], dim=-1)).min(dim=0).values
+            target_q = rewards + self.gamma * not_done * next_q
+            # Actions for the CQL penalty, each with its log-density for importance weighting:
+            # uniform on [-1, 1]^|A|, and n_act samples of the (updated) policy at s and at s'.
+            act_dim = actions.shape[-1]
+            random_actions = th.rand(n_act, self.batch_size, act_dim, device=self.device) * 2 - 1
+            random_log_density = th.full((n_act, self.batch_size), act_dim * math.log(0.5), device=self.device)
+            current_actions, current_log_prob = policy.actor.sample(actor_in, n_act)
+            next_state_actions, next_state_log_prob = policy.actor.sample(next_actor_in, n_act)
+            sampled = th.cat([random_actions, current_actions, next_state_actions])  # (3n, B, |A|)
+            sampled_log_density = th.cat([random_log_density, current_log_prob, next_state_log_prob])  # (3n, B)
+
+        # One fused pass of both critics over the data action and the 3n sampled actions, all at (s, z).
+        all_actions = th.cat([actions.unsqueeze(0), sampled])  # (1 + 3n, B, |A|)
+        ctx = critic_ctx.unsqueeze(0).expand(all_actions.shape[0], -1, -1)
+        q_all = policy.critic(th.cat([ctx, all_actions], dim=-1).reshape(-1, critic_ctx.shape[-1] + act_dim))
+        q_all = q_all.view(policy.n_critics, 1 + 3 * n_act, self.batch_size)
+        q_data = q_all[:, 0]  # (n_critics, B)
+        td_loss = (q_data - target_q).square().mean(dim=-1).sum()
+        # CQL(H): T * logsumexp over all 3n sampled actions of (Q - log density) / T, minus Q of the data action.
+        weighted = (q_all[:, 1:] - sampled_log_density) / self.cql_temperature
+        cql_penalty = (self.cql_temperature * th.logsumexp(weighted, dim=1) - q_data).mean(dim=-1)
+        critic_loss = td_loss + self.cql_weight * cql_penalty.sum()
+        self.critic_optimizer.zero_grad(set_to_none=True)
+        critic_loss.backward()
+        self.critic_optimizer.step()
+        polyak_update(policy.critic.parameters(), policy.critic_target.parameters(), self.tau)
+
+        logs = {
+            "actor_loss": actor_loss.detach(),
+            "critic_loss": critic_loss.detach(),
+            "td_loss": td_loss.detach(),
+            "cql_penalty": cql_penalty.detach().mean(),
+            "ent_coef": ent_coef.squeeze(),
+            "ent_coef_loss": ent_coef_loss.detach(),
+            "q_data": q_data.detach().mean(),
+        }
+        self._check_finite(logs, "CQL", self.num_timesteps + 1)
+        return logs
+
+    # ------------------------------------------------------------------------------------------ prediction
+
+    def predict(
+        self,
+        observation: np.ndarray,
+        state: DoraState | None = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = True,
+    ) -> tuple[np.ndarray, DoraState]:
+        """Act online from the current observation and the last H transitions (no gradient steps, no
+        pre-collected context), with sb3-contrib RecurrentPPO's contract.
+
+        :param observation: one observation or a VecEnv batch
+        :param state: the state returned by the previous call (None at the start)
+        :param episode_start: true where an episode starts (its window is cleared)
+        :param deterministic: ``tanh`` of the mean (default, as the paper evaluates) or a sample
+        :return: the actions and the next state
+        """
+        return self.policy.predict(observation, state, episode_start, deterministic)

@@ -1,0 +1,211 @@
+"""sb3_dora.DORA: the two training stages, save/load, SB3 evaluation tools, logging, and clear errors."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch as th
+from conftest import TINY_DORA
+from stable_baselines3.common.callbacks import EvalCallback
+from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.logger import configure
+from stable_baselines3.common.vec_env import DummyVecEnv
+
+import nonstationary_envs
+from sb3_dora import DORA, ContextEncoder, DoraEncoder
+from sb3_dora.data import MultiTaskDataset
+from sb3_dora.data.collect import TransitionRecorder, record_rollouts
+from sb3_dora.data.storage import TaskDataset, build_meta
+from sb3_dora.diagnostics import linear_probe_r2
+
+ENV_ID = "DoraPendulumGravity-v0"
+
+
+def _rollout_dataset(split: str, task: int, n: int, seed: int) -> MultiTaskDataset:
+    env = gym.make(ENV_ID, split=split, task=task)
+    arrays = record_rollouts(env, n, seed=seed)
+    info = nonstationary_envs.task_set(ENV_ID, split)[task].to_dict()
+    meta = build_meta(arrays, ENV_ID, {}, info, env.observation_space, env.action_space, {})
+    return MultiTaskDataset([TaskDataset(arrays, meta)])
+
+
+def test_encoder_separates_held_out_tasks(trained_dora: DORA) -> None:
+    encoder = trained_dora.policy.context_encoder
+    assert isinstance(encoder, DoraEncoder) and not any(p.requires_grad for p in encoder.parameters())
+    z, u = [], []
+    for task in range(10):  # IID test tasks: other tasks, other episodes than the training data
+        data = _rollout_dataset("iid", task, 200, seed=100 + task)
+        t = np.flatnonzero(np.arange(len(data)) - data.episode_start >= 3)  # windows with some history
+        with th.no_grad():
+            z.append(encoder(th.as_tensor(data.windows(t))).numpy())
+        u.append(np.full(len(t), data.log_scales[0]))
+    r2 = linear_probe_r2(np.concatenate(z), np.concatenate(u))
+    assert r2 > 0.4, f"linear-probe R2 of the log-gravity from z is {r2:.2f}"
+
+
+def test_losses_are_logged(random_collected: Path, tmp_path: Path) -> None:
+    model = DORA(dataset=random_collected, **{**TINY_DORA, "encoder_steps": 20})
+    model.set_logger(configure(str(tmp_path), ["csv"]))
+    model.learn(30, log_interval=10)
+    with open(tmp_path / "progress.csv") as f:
+        rows = list(csv.DictReader(f))
+    columns = set(rows[0])
+    expected = {
+        "encoder/distortion_loss",
+        "encoder/debias_loss",
+        "train/critic_loss",
+        "train/actor_loss",
+        "train/cql_penalty",
+        "train/ent_coef",
+        "train/td_loss",
+    }
+    assert expected <= columns
+    train_rows = [r for r in rows if r["train/critic_loss"]]
+    assert len(train_rows) == 3 and all(np.isfinite(float(r["train/critic_loss"])) for r in train_rows)
+    assert model.num_timesteps == 30 and model.encoder_trained
+
+
+def test_save_load_round_trip(trained_dora: DORA, tmp_path: Path) -> None:
+    path = tmp_path / "dora.zip"
+    trained_dora.save(path)
+    loaded = DORA.load(path, device="cpu")  # no dataset needed
+    assert loaded.dataset is None and loaded.encoder_trained
+    assert loaded.history_len == trained_dora.history_len and loaded.beta == trained_dora.beta
+    obs = np.random.default_rng(0).normal(size=(20, 9))
+    state_a = state_b = None
+    for step in range(20):  # the same actions along a trajectory, state included
+        start = np.array([step == 0])
+        a, state_a = trained_dora.predict(obs[step], state_a, start)
+        b, state_b = loaded.predict(obs[step], state_b, start)
+        np.testing.assert_array_equal(a, b)
+    for p, q in zip(trained_dora.policy.state_dict().values(), loaded.policy.state_dict().values(), strict=True):
+        assert th.equal(p, q)
+
+
+def test_online_window_equals_offline_window(trained_dora: DORA) -> None:
+    # Pendulum episodes under random-ish play are short: the 150 steps cross many episode starts and task changes.
+    recorder = TransitionRecorder(gym.make(ENV_ID, split="nonstationary", change_every=10), 150)
+    obs, _ = recorder.reset(seed=3)
+    state, start, online = None, True, []
+    while recorder.size < 150:
+        action, state = trained_dora.predict(obs, state, np.array([start]), deterministic=False)
+        online.append(state[0][0].copy())
+        obs, _, terminated, truncated, _ = recorder.step(action)
+        start = terminated or truncated
+        if start:
+            obs, _ = recorder.reset()
+    arrays = recorder.recorded()
+    assert arrays["terminated"].sum() >= 3
+    info = {"index": 0, "split": "nonstationary", "log_scale": 0.0, "multiplier": 1.0, "parameter": "gravity"}
+    meta = build_meta(arrays, ENV_ID, {}, info, recorder.observation_space, recorder.action_space, {})
+    offline = MultiTaskDataset([TaskDataset(arrays, meta)], history_len=trained_dora.history_len)
+    np.testing.assert_array_equal(np.array(online), offline.windows(np.arange(150)))
+
+
+def test_vecenv_batch_matches_single_predictions(trained_dora: DORA) -> None:
+    rng = np.random.default_rng(1)
+    obs = rng.normal(size=(12, 3, 9))
+    starts = rng.random((12, 3)) < 0.2
+    starts[0] = True
+    batch_state, single_states = None, [None, None, None]
+    for step in range(12):
+        batch_actions, batch_state = trained_dora.predict(obs[step], batch_state, starts[step])
+        assert batch_actions.shape == (3, 1)
+        for env in range(3):
+            action, single_states[env] = trained_dora.predict(obs[step, env], single_states[env], starts[step, [env]])
+            assert action.shape == (1,)
+            np.testing.assert_allclose(batch_actions[env], action, atol=1e-6)
+            np.testing.assert_allclose(batch_state[0][env], single_states[env][0][0], atol=1e-6)
+
+
+def test_evaluate_policy_and_eval_callback(random_collected: Path, tmp_path: Path) -> None:
+    eval_env = gym.make(ENV_ID, split="nonstationary")
+    model = DORA(env=gym.make(ENV_ID), dataset=random_collected, **{**TINY_DORA, "encoder_steps": 10})
+    callback = EvalCallback(eval_env, n_eval_episodes=2, eval_freq=10, log_path=str(tmp_path), verbose=0)
+    model.learn(20, callback=callback, progress_bar=True)
+    evaluations = np.load(tmp_path / "evaluations.npz")
+    assert list(evaluations["timesteps"]) == [10, 20]
+    mean, _ = evaluate_policy(
+        model, DummyVecEnv([lambda: gym.make(ENV_ID, split="nonstationary")] * 2), n_eval_episodes=4
+    )
+    assert np.isfinite(mean) and mean > 0
+
+
+class MeanPoolEncoder(ContextEncoder):
+    """A user's encoder: mean of the tokens through a linear layer, trained to regress nothing but its task id."""
+
+    def __init__(self, observation_space, action_space, history_len=8, latent_dim=2, width=8):
+        super().__init__(observation_space, action_space, history_len, latent_dim)
+        self.net = th.nn.Sequential(th.nn.Linear(self.token_dim, width), th.nn.Tanh(), th.nn.Linear(width, latent_dim))
+
+    def forward(self, windows):
+        self.check_windows(windows)
+        return self.net(windows.mean(dim=1))
+
+    def representation_loss(self, windows, task_ids):
+        z = self(windows)
+        loss = (z[:, 0] - task_ids.float()).square().mean()
+        return loss, {"regression_loss": loss.detach()}
+
+
+def test_custom_encoder_plugs_in(random_collected: Path, tmp_path: Path) -> None:
+    kwargs = {**TINY_DORA, "encoder_steps": 30}
+    kwargs["policy_kwargs"] = dict(
+        net_arch=[16], context_encoder_class=MeanPoolEncoder, context_encoder_kwargs=dict(width=4)
+    )
+    model = DORA(dataset=random_collected, latent_dim=3, **kwargs).learn(10)
+    encoder = model.policy.context_encoder
+    assert isinstance(encoder, MeanPoolEncoder) and encoder.net[0].out_features == 4
+    model.save(tmp_path / "custom.zip")
+    loaded = DORA.load(tmp_path / "custom.zip", device="cpu")
+    assert isinstance(loaded.policy.context_encoder, MeanPoolEncoder)
+    obs = np.zeros(9)
+    np.testing.assert_array_equal(model.predict(obs)[0], loaded.predict(obs)[0])
+
+
+def test_dataset_spaces_must_match_the_env(random_collected: Path) -> None:
+    with pytest.raises(ValueError, match=r"observation_space .* differs from the env's"):
+        DORA(env=gym.make("DoraHopperGravity-v0"), dataset=random_collected, **TINY_DORA)
+
+
+def test_wrong_observation_shape_in_predict(trained_dora: DORA) -> None:
+    with pytest.raises(ValueError, match=r"Unexpected observation shape \(4,\)"):
+        trained_dora.predict(np.zeros(4))
+    _, state = trained_dora.predict(np.zeros((2, 9)))
+    with pytest.raises(ValueError, match="Pass state=None to start anew"):
+        trained_dora.predict(np.zeros((3, 9)), state)
+
+
+def test_encoder_class_must_be_a_context_encoder(random_collected: Path) -> None:
+    with pytest.raises(TypeError, match=r"must be a subclass of sb3_dora\.encoders\.ContextEncoder"):
+        DORA(dataset=random_collected, policy_kwargs=dict(context_encoder_class=th.nn.GRU))
+
+
+class NaNAfterThreeSteps(MeanPoolEncoder):
+    calls = 0
+
+    def representation_loss(self, windows, task_ids):
+        loss, logs = super().representation_loss(windows, task_ids)
+        type(self).calls += 1
+        if type(self).calls >= 3:
+            logs["regression_loss"] = loss.detach() * float("nan")
+            loss = loss * float("nan")
+        return loss, logs
+
+
+def test_a_nan_loss_stops_training(random_collected: Path) -> None:
+    kwargs = {**TINY_DORA, "policy_kwargs": dict(net_arch=[16], context_encoder_class=NaNAfterThreeSteps)}
+    with pytest.raises(FloatingPointError, match=r"encoder step 3: the loss became non-finite .*regression_loss"):
+        DORA(dataset=random_collected, **kwargs).learn(5)
+
+
+def test_missing_dataset_is_a_clear_error(trained_dora: DORA, tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="needs a dataset"):
+        DORA()
+    trained_dora.save(tmp_path / "m.zip")
+    with pytest.raises(ValueError, match="No dataset: pass dataset="):
+        DORA.load(tmp_path / "m.zip").learn(1)

@@ -1,0 +1,91 @@
+"""DoraEncoder's losses: the exact Gaussian KL, the padding mask, the task means, the authors' variants."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch as th
+from torch.distributions import Independent, Normal, kl_divergence
+
+from sb3_dora.encoders import ContextEncoder, DoraEncoder
+
+OBS = gym.spaces.Box(-np.inf, np.inf, (3,), np.float64)
+ACT = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+
+
+def _encoder(**kwargs) -> DoraEncoder:
+    th.manual_seed(0)
+    encoder = DoraEncoder(OBS, ACT, history_len=4, latent_dim=2, **kwargs)
+    encoder.setup_tasks(3)
+    return encoder
+
+
+def test_forward_is_the_last_prefix_and_is_bounded() -> None:
+    encoder = _encoder()
+    windows = th.randn(5, 4, 5)
+    z = encoder(windows)
+    assert z.shape == (5, 2) and bool((z.abs() < 1).all())
+    th.testing.assert_close(z, encoder.prefix_means(windows)[:, -1])
+    # The GRU starts from zero for each window: a window's z does not depend on the others in the batch.
+    th.testing.assert_close(encoder(windows[2:3]), z[2:3])
+
+
+def test_debias_loss_is_the_exact_kl_of_the_fixed_width_gaussians() -> None:
+    encoder = _encoder(latent_std=0.3)
+    windows = th.randn(6, 4, 5)
+    prefixes = encoder.prefix_means(windows)
+    expected = 0.0
+    for t in range(1, 4):
+        p = Independent(Normal(prefixes[:, t], 0.3), 1)
+        q = Independent(Normal(prefixes[:, t - 1], 0.3), 1)
+        expected = expected + kl_divergence(p, q)
+    th.testing.assert_close(encoder.debias_loss(windows, prefixes), expected.mean())
+
+
+def test_debias_loss_skips_all_padding_prefixes() -> None:
+    encoder = _encoder()
+    windows = th.randn(2, 4, 5)
+    windows[0, :3] = 0.0  # an episode's first window: three padding tokens, one real token
+    windows[1, :2] = 0.0  # two real tokens: only the last pair counts
+    prefixes = encoder.prefix_means(windows)
+    per_window = (prefixes[:, 1:] - prefixes[:, :-1]).square().sum(-1) / (2 * 0.5**2)
+    expected = (0.0 + per_window[1, 2]) / 2
+    th.testing.assert_close(encoder.debias_loss(windows, prefixes), expected)
+
+
+def test_distortion_loss_and_task_means() -> None:
+    encoder = _encoder(alpha=0.5, ema_lambda=0.25)
+    z = th.tensor([[0.1, 0.0], [0.3, 0.0], [-0.5, 0.2]])
+    task_ids = th.tensor([0, 0, 1])
+    loss = encoder.distortion_loss(z, task_ids)
+    # First sight of a task: its mean is the batch mean; task 2 is unseen and left out of the softmax.
+    th.testing.assert_close(encoder.task_means[:2], th.tensor([[0.2, 0.0], [-0.5, 0.2]]))
+    assert encoder.task_seen.tolist() == [True, True, False]
+    logits = -th.cdist(z, encoder.task_means[:2]).square() / 0.5
+    th.testing.assert_close(loss, th.nn.functional.cross_entropy(logits, task_ids))
+    encoder.distortion_loss(th.tensor([[0.6, 0.0]]), th.tensor([0]))
+    th.testing.assert_close(encoder.task_means[0], th.tensor([0.25 * 0.6 + 0.75 * 0.2, 0.0]))
+
+
+def test_total_loss_trains_and_authors_variants_differ() -> None:
+    windows, task_ids = th.randn(16, 4, 5), th.randint(0, 3, (16,))
+    paper, logs = _encoder(beta=0.5).representation_loss(windows, task_ids)
+    th.testing.assert_close(paper, logs["distortion_loss"] + 0.5 * logs["debias_loss"])
+    paper.backward()
+    authors, _ = _encoder(beta=0.5, authors_distortion=True, authors_debias=True).representation_loss(windows, task_ids)
+    assert not th.isclose(paper.detach(), authors.detach())
+
+
+def test_bad_encoder_input() -> None:
+    encoder = _encoder()
+    with pytest.raises(ValueError, match=r"Windows must have shape \(batch, 4, 5\)"):
+        encoder(th.zeros(2, 8, 5))
+    with pytest.raises(RuntimeError, match="setup_tasks"):
+        DoraEncoder(OBS, ACT).representation_loss(th.zeros(2, 8, 5), th.zeros(2, dtype=th.long))
+    with pytest.raises(ValueError, match="alpha must be positive"):
+        DoraEncoder(OBS, ACT, alpha=0.0)
+    with pytest.raises(ValueError, match=r"ema_lambda must lie in \(0, 1\]"):
+        DoraEncoder(OBS, ACT, ema_lambda=1.5)
+    with pytest.raises(TypeError):
+        ContextEncoder(OBS, ACT)  # abstract
