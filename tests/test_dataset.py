@@ -88,3 +88,8 @@ def test_mixed_families_and_duplicate_indices_are_refused() -> None:
         MultiTaskDataset([synthetic_task(0, [3], [True]), synthetic_task(0, [4], [True])])
     with pytest.raises(ValueError, match="history_len must be a positive integer"):
         MultiTaskDataset([synthetic_task(0, [3], [True])], history_len=0)
+
+
+def test_sampling_limit_draws_from_the_first_transitions(dataset: MultiTaskDataset) -> None:
+    t = dataset.sample_indices(500, np.random.default_rng(0), limit=2)
+    assert set(t) == {0, 1, 8, 9}

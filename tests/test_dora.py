@@ -209,3 +209,16 @@ def test_missing_dataset_is_a_clear_error(trained_dora: DORA, tmp_path: Path) ->
     trained_dora.save(tmp_path / "m.zip")
     with pytest.raises(ValueError, match="No dataset: pass dataset="):
         DORA.load(tmp_path / "m.zip").learn(1)
+
+
+def test_authors_variants_train(random_collected: Path) -> None:
+    variants = dict(critic_task_mean_noise=0.005, authors_growing_buffer=True, authors_cql_logsumexp=True)
+    kwargs = {**TINY_DORA, "encoder_steps": 20}
+    kwargs["policy_kwargs"] = dict(
+        net_arch=[16], context_encoder_kwargs=dict(authors_distortion=True, authors_debias=True)
+    )
+    model = DORA(dataset=random_collected, **variants, **kwargs).learn(10)
+    assert model.policy.context_encoder.authors_distortion and model.num_timesteps == 10
+    assert "task_mean_z" in model._labels
+    reference = DORA(dataset=random_collected, **{**TINY_DORA, "encoder_steps": 20}).learn(10)
+    assert not np.allclose(model.predict(np.zeros(9))[0], reference.predict(np.zeros(9))[0])

@@ -173,24 +173,29 @@ class MultiTaskDataset:
         last = np.concatenate([self.next_observations[t], self.actions[t]], axis=-1)[:, None]
         return np.concatenate([self._history(t, self.history_len - 1), last], axis=1)
 
-    def sample_indices(self, batch_size: int, rng: np.random.Generator) -> np.ndarray:
+    def sample_indices(self, batch_size: int, rng: np.random.Generator, limit: int | None = None) -> np.ndarray:
         """Transition indices drawn as Algorithm 1 does: a task uniformly, then a transition uniformly within it.
 
         :param batch_size: number of indices
         :param rng: the random generator
+        :param limit: draw only from the first ``limit`` transitions of each task (None: all of them)
         :return: global transition indices, shape ``(batch_size,)``
         """
         task = rng.integers(self.n_tasks, size=batch_size)
-        return self.offsets[task] + (rng.random(batch_size) * self.counts[task]).astype(np.int64)
+        counts = self.counts if limit is None else np.clip(self.counts, None, max(int(limit), 1))
+        return self.offsets[task] + (rng.random(batch_size) * counts[task]).astype(np.int64)
 
-    def sample_windows(self, batch_size: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    def sample_windows(
+        self, batch_size: int, rng: np.random.Generator, limit: int | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
         """A batch for encoder training (Algorithm 1).
 
         :param batch_size: number of windows
         :param rng: the random generator
+        :param limit: draw only from the first ``limit`` transitions of each task (None: all of them)
         :return: windows of shape ``(B, H, token_dim)`` and their task ids ``(B,)``
         """
-        t = self.sample_indices(batch_size, rng)
+        t = self.sample_indices(batch_size, rng, limit)
         return self.windows(t), self.task_ids[t]
 
     def sample_transitions(self, batch_size: int, rng: np.random.Generator) -> dict[str, np.ndarray]:

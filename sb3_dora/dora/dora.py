@@ -97,6 +97,12 @@ class DORA(BaseAlgorithm):
     :param critic_task_mean_noise: the authors' code variant (off by default, None): condition the critics on
         the per-task mean ``z`` plus Gaussian noise of this standard deviation (authors: 0.005) instead of the
         transition's own ``z``
+    :param authors_growing_buffer: the authors' code variant (off by default): the encoder's windows are drawn,
+        at encoder step ``k``, from only the first ``k`` transitions of each task (their encoder buffer grows by
+        one replayed transition per update)
+    :param authors_cql_logsumexp: the authors' code variant (off by default), inherited from a bug of
+        OfflineRL-Kit as they ran it: the CQL logsumexp runs over the 3 kinds of sampled action (random, pi(s),
+        pi(s')) for each sample index, then averages, instead of over all ``3 * cql_n_actions`` actions
     :param policy_kwargs: keyword arguments of the policy: ``net_arch``, ``activation_fn``, ``n_critics``,
         ``context_encoder_class``, ``context_encoder_kwargs``
     :param tensorboard_log: folder of TensorBoard logs, or None
@@ -134,6 +140,8 @@ class DORA(BaseAlgorithm):
         cql_n_actions: int = 10,
         target_entropy: str | float = "auto",
         critic_task_mean_noise: float | None = None,
+        authors_growing_buffer: bool = False,
+        authors_cql_logsumexp: bool = False,
         policy_kwargs: dict[str, Any] | None = None,
         tensorboard_log: str | None = None,
         verbose: int = 0,
@@ -172,6 +180,8 @@ class DORA(BaseAlgorithm):
         self.cql_n_actions = int(cql_n_actions)
         self.target_entropy = target_entropy
         self.critic_task_mean_noise = critic_task_mean_noise
+        self.authors_growing_buffer = bool(authors_growing_buffer)
+        self.authors_cql_logsumexp = bool(authors_cql_logsumexp)
         self.encoder_trained = False
         self.dataset: MultiTaskDataset | None = None
         self._labels: dict[str, th.Tensor] | None = None
@@ -363,7 +373,8 @@ class DORA(BaseAlgorithm):
         sums: dict[str, th.Tensor] = {}
         n = 0
         for step in tqdm(range(1, steps + 1), desc="encoder", unit="step", disable=not progress_bar):
-            windows, task_ids = dataset.sample_windows(self.encoder_batch_size, self._rng)
+            limit = step if self.authors_growing_buffer else None
+            windows, task_ids = dataset.sample_windows(self.encoder_batch_size, self._rng, limit=limit)
             loss, logs = encoder.representation_loss(
                 th.as_tensor(windows, device=self.device), th.as_tensor(task_ids, device=self.device)
             )
@@ -470,7 +481,11 @@ class DORA(BaseAlgorithm):
         td_loss = (q_data - target_q).square().mean(dim=-1).sum()
         # CQL(H): T * logsumexp over all 3n sampled actions of (Q - log density) / T, minus Q of the data action.
         weighted = (q_all[:, 1:] - sampled_log_density) / self.cql_temperature
-        cql_penalty = (self.cql_temperature * th.logsumexp(weighted, dim=1) - q_data).mean(dim=-1)
+        if self.authors_cql_logsumexp:  # the authors' variant: over the 3 kinds only, then the mean over samples
+            soft_max = th.logsumexp(weighted.view(policy.n_critics, 3, n_act, -1), dim=1).mean(dim=1)
+        else:
+            soft_max = th.logsumexp(weighted, dim=1)
+        cql_penalty = (self.cql_temperature * soft_max - q_data).mean(dim=-1)
         critic_loss = td_loss + self.cql_weight * cql_penalty.sum()
         self.critic_optimizer.zero_grad(set_to_none=True)
         critic_loss.backward()

@@ -1,0 +1,113 @@
+"""Encoder and CQL updates per second, and the CQL update's achieved GFLOP/s against a plain matmul peak.
+
+Runs on synthetic offline data with the Cheetah dimensions (obs 17, action 6, 10 tasks), for the paper's network
+sizes and for a small CPU preset, on the chosen device. The FLOPs of one CQL update (forward and backward of
+every network) are counted by ``torch.utils.flop_counter``; the peak is a large float32 matmul timed in the
+same run.
+
+    python benchmarks/dora_updates.py [--device cpu] [--seconds 10]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import gymnasium as gym
+import numpy as np
+import torch as th
+from torch.utils.flop_counter import FlopCounterMode
+
+from sb3_dora import DORA
+from sb3_dora.data import MultiTaskDataset
+from sb3_dora.data.storage import TaskDataset, build_meta
+
+PRESETS = {
+    "paper": dict(batch_size=256, encoder_batch_size=256, cql_n_actions=10, policy_kwargs=dict(net_arch=[256] * 3)),
+    "cpu": dict(batch_size=128, encoder_batch_size=128, cql_n_actions=4, policy_kwargs=dict(net_arch=[64, 64])),
+}
+
+
+def synthetic_dataset(n_tasks: int = 10, n: int = 5000, obs_dim: int = 17, act_dim: int = 6) -> MultiTaskDataset:
+    rng = np.random.default_rng(0)
+    obs_space = gym.spaces.Box(-np.inf, np.inf, (obs_dim,), np.float64)
+    act_space = gym.spaces.Box(-1.0, 1.0, (act_dim,), np.float32)
+    tasks = []
+    for k in range(n_tasks):
+        done = np.zeros(n, dtype=bool)
+        done[999::1000] = True
+        arrays = {
+            "observations": rng.normal(size=(n, obs_dim)),
+            "actions": rng.uniform(-1, 1, (n, act_dim)).astype(np.float32),
+            "rewards": rng.normal(size=n).astype(np.float32),
+            "next_observations": rng.normal(size=(n, obs_dim)),
+            "terminated": np.zeros(n, dtype=bool),
+            "truncated": done,
+        }
+        task = {"index": k, "split": "train", "log_scale": 0.0, "multiplier": 1.0, "parameter": "synthetic"}
+        tasks.append(TaskDataset(arrays, build_meta(arrays, "Synthetic-v0", {}, task, obs_space, act_space, {})))
+    return MultiTaskDataset(tasks)
+
+
+def rate(step, seconds: float, sync) -> float:
+    step()  # warm-up
+    sync()
+    n, start = 0, time.perf_counter()
+    while time.perf_counter() - start < seconds:
+        step()
+        n += 1
+    sync()
+    return n / (time.perf_counter() - start)
+
+
+def matmul_peak(device: th.device, seconds: float, sync) -> float:
+    a = th.randn(2048, 2048, device=device)
+    b = th.randn(2048, 2048, device=device)
+    return rate(lambda: a @ b, seconds, sync) * 2 * 2048**3 / 1e9
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--seconds", type=float, default=10.0)
+    args = parser.parse_args()
+    device = th.device(args.device)
+    sync = th.cuda.synchronize if device.type == "cuda" else (lambda: None)
+    data = synthetic_dataset()
+    peak = matmul_peak(device, args.seconds / 2, sync)
+    print(f"device {device}, torch threads {th.get_num_threads()}, float32 matmul 2048^3: {peak:.1f} GFLOP/s")
+    print(
+        f"{'preset':<7} {'encoder upd/s':>13} {'CQL upd/s':>10} {'CQL GFLOP/upd':>14} {'CQL GFLOP/s':>12}"
+        f" {'of peak':>8}"
+    )
+    for name, preset in PRESETS.items():
+        model = DORA(dataset=data, encoder_steps=0, device=device, seed=0, **preset)
+        encoder = model.policy.context_encoder
+        encoder.setup_tasks(data.n_tasks)
+
+        def encoder_step(model=model, encoder=encoder) -> None:
+            windows, task_ids = data.sample_windows(model.encoder_batch_size, model._rng)
+            loss, _ = encoder.representation_loss(
+                th.as_tensor(windows, device=device), th.as_tensor(task_ids, device=device)
+            )
+            model.encoder_optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            model.encoder_optimizer.step()
+
+        encoder_rate = rate(encoder_step, args.seconds, sync)
+        model.train_encoder(0)
+        labels = model._label_transitions()
+        counter = FlopCounterMode(display=False)
+        with counter:
+            model._cql_step(labels)
+        flops = counter.get_total_flops()
+        cql_rate = rate(lambda model=model, labels=labels: model._cql_step(labels), args.seconds, sync)
+        achieved = flops * cql_rate / 1e9
+        print(
+            f"{name:<7} {encoder_rate:>13.0f} {cql_rate:>10.1f} {flops / 1e9:>14.3f} {achieved:>12.1f} "
+            f"{achieved / peak:>8.0%}"
+        )
+
+
+if __name__ == "__main__":
+    main()
