@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import copy
 import inspect
+import json
 import multiprocessing
 import os
 import shutil
@@ -249,8 +250,6 @@ def _remove_stale_temporaries(out: Path) -> None:
 
 
 def _check_finished(folder: Path, env_id: str, n_transitions: int, seed: int, hyperparams: dict[str, Any]) -> None:
-    import json
-
     meta = json.loads((folder / META_FILE).read_text())
     before = {
         "env": meta["env_id"],
