@@ -10,11 +10,11 @@ from pathlib import Path
 from sb3_dora.data.storage import STORAGE_FORMATS, DatasetError, checksum
 
 
-def _task_list(text: str) -> list[int]:
+def _int_list(text: str) -> list[int]:
     try:
         return [int(part) for part in text.split(",") if part.strip()]
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected task indices such as 0,1,2; got {text!r}") from None
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers such as 0,1,2; got {text!r}") from None
 
 
 def _cmd_collect(args: argparse.Namespace) -> int:
@@ -62,6 +62,42 @@ def _cmd_inspect(args: argparse.Namespace) -> int:
     return 0
 
 
+def _run_settings(args: argparse.Namespace) -> tuple[Path, dict]:
+    """The run folder's settings: the saved ones, or new ones from --preset / --env (``run`` always resolves)."""
+    from sb3_dora import pipeline
+
+    out = Path(args.out)
+    if args.command != "run" and (out / pipeline.RUN_FILE).is_file() and args.preset is None and args.env is None:
+        settings = pipeline.read_settings(out)
+        if args.seeds is not None:
+            settings["seeds"] = args.seeds
+        return out, settings
+    settings = pipeline.resolve_settings(args.env, args.preset or "quickstart", args.seeds, args.config)
+    return pipeline.prepare_run(out, settings), settings
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    from sb3_dora import pipeline
+
+    out, settings = _run_settings(args)
+    progress = not args.no_progress
+    if args.command == "run":
+        pipeline.collect_stage(out, settings, n_jobs=args.n_jobs, progress_bar=progress)
+    if args.command in ("run", "train"):
+        for seed in settings["seeds"]:
+            print(f"model: {pipeline.train_stage(out, settings, seed, progress_bar=progress).resolve()}")
+    if args.command in ("run", "evaluate"):
+        for seed in settings["seeds"]:
+            episodes, _ = pipeline.evaluate_stage(out, settings, seed)
+            print(f"evaluation: {episodes.resolve()}")
+    if args.command in ("run", "report"):
+        report = pipeline.report_stage(out, settings)
+        print(report.read_text().split("## Encoder diagnostics")[0].rstrip())
+        print(f"\nreport: {report.resolve()}\nresults: {(out / 'results.csv').resolve()}")
+        print(f"figures: {(out / 'figures').resolve()}\ntraining logs: {(out / 'logs').resolve()}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """:return: the parser of the ``sb3-dora`` command."""
     parser = argparse.ArgumentParser(prog="sb3-dora", description="DORA offline meta-RL for non-stationary dynamics.")
@@ -70,7 +106,7 @@ def build_parser() -> argparse.ArgumentParser:
     collect = commands.add_parser("collect", help="collect one offline dataset per training task with SAC")
     collect.add_argument("--env", required=True, help="env id, e.g. DoraPendulumGravity-v0")
     collect.add_argument("--out", required=True, help="dataset folder (created; finished tasks are kept)")
-    collect.add_argument("--tasks", type=_task_list, default=None, help="train task indices, e.g. 0,1,2 (default all)")
+    collect.add_argument("--tasks", type=_int_list, default=None, help="train task indices, e.g. 0,1,2 (default all)")
     collect.add_argument("--transitions", type=int, default=None, help="transitions per task (default: the config's)")
     collect.add_argument("--n-jobs", type=int, default=1, help="tasks collected in parallel processes")
     collect.add_argument("--seed", type=int, default=0)
@@ -82,6 +118,26 @@ def build_parser() -> argparse.ArgumentParser:
     inspect = commands.add_parser("inspect", help="validate a dataset folder and print a table per task")
     inspect.add_argument("dir")
     inspect.set_defaults(func=_cmd_inspect)
+
+    stages = {
+        "run": "collect, train, evaluate and report in one go (finished stages are reused)",
+        "train": "train one DORA per seed on DIR/data",
+        "evaluate": "evaluate each seed's model under the preset's protocols",
+        "report": "rebuild DIR/report.md, results.csv, diagnostics and figures from the evaluations",
+    }
+    for name, help_text in stages.items():
+        stage = commands.add_parser(name, help=help_text)
+        stage.add_argument("--out", required=True, help="the run folder")
+        stage.add_argument("--env", default=None, help="env id (default: the preset's, or the run folder's)")
+        stage.add_argument(
+            "--preset", default=None, help="a preset of zoo_configs/dora.yml: quickstart (default), cpu, paper"
+        )
+        stage.add_argument("--seeds", type=_int_list, default=None, help="training seeds, e.g. 0,1,2")
+        stage.add_argument("--config", default=None, help="a DORA config (default: zoo_configs/dora.yml)")
+        stage.add_argument("--no-progress", action="store_true", help="no progress bars")
+        if name == "run":
+            stage.add_argument("--n-jobs", type=int, default=2, help="tasks collected in parallel processes")
+        stage.set_defaults(func=_cmd_run)
     return parser
 
 

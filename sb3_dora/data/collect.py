@@ -285,6 +285,7 @@ def collect(
     seed: int = 0,
     storage: str = "minari",
     config: str | os.PathLike | None = None,
+    overrides: dict[str, Any] | None = None,
     progress_bar: bool = True,
 ) -> list[Path]:
     """Collect one offline dataset per training task (``sb3-dora collect``).
@@ -297,6 +298,7 @@ def collect(
     :param seed: the collection seed: the same seed gives the same data
     :param storage: ``"minari"`` (default) or ``"npz"``
     :param config: an rl-zoo SAC config, default the packaged ``zoo_configs/sac.yml``
+    :param overrides: entries replacing the config's (e.g. a preset's smaller ``policy_kwargs``)
     :param progress_bar: show a progress bar over all transitions
     :return: the folders of all requested tasks (collected now or before)
     :raises ValueError: for bad arguments; :class:`DatasetError` when ``out`` holds other data
@@ -306,7 +308,7 @@ def collect(
         raise ValueError(f"Unknown storage {storage!r}: the allowed storages are {', '.join(STORAGE_FORMATS)}.")
     if int(n_jobs) < 1:
         raise ValueError(f"n_jobs must be at least 1, got {n_jobs}.")
-    hyperparams = load_hyperparams(env_id, config or default_config_path("sac"))
+    hyperparams = {**load_hyperparams(env_id, config or default_config_path("sac")), **(overrides or {})}
     budget, _, _ = sac_hyperparams(hyperparams)
     n_transitions = int(transitions if transitions is not None else budget)
     if n_transitions < 1:

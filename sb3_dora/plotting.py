@@ -1,0 +1,171 @@
+"""The paper's representation figures as PNG files (matplotlib), each computed from data a test can check.
+
+- Fig. 3, :func:`latent_scatter_points` / :func:`plot_latent_scatter`: ``z`` of windows from the IID test tasks,
+  coloured by the true log-parameter (t-SNE to 2-D when ``latent_dim > 2``);
+- Fig. 4, :func:`tracking_points` / :func:`plot_tracking`: ``z`` and the true parameter along one
+  non-stationary episode;
+- Fig. 5, :func:`plot_debias`: windows of two behaviour policies in five unseen dynamics
+  (:func:`sb3_dora.diagnostics.behaviour_latents`), a marker per policy.
+
+The windows of Fig. 3 and 4 are those the trained policy met online in the evaluation episodes
+(:func:`sb3_dora.evaluation.run_protocol` with ``record_latents=True``), the setting the encoder serves at test time.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from sb3_dora.diagnostics import latent_columns
+
+#: The largest |u| of any split: the true parameter is plotted as u / U_MAX, in [-1, 1] like tanh's z.
+U_MAX = 1.8
+
+
+def _pyplot() -> Any:
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")  # files only: no display needed
+        import matplotlib.pyplot as plt
+    except ImportError as error:
+        raise ImportError('The figures need matplotlib: pip install "sb3-dora[plots]"') from error
+    return plt
+
+
+def two_dimensional(z: np.ndarray, seed: int = 0) -> np.ndarray:
+    """``z`` itself when it has at most 2 dimensions, else its t-SNE embedding in 2-D (as the paper's Fig. 3).
+
+    :param z: shape ``(n, latent_dim)``
+    :param seed: seed of t-SNE
+    :return: shape ``(n, 2)`` (a zero second column for a 1-D ``z``)
+    """
+    z = np.asarray(z, dtype=np.float64)
+    if z.shape[1] == 1:
+        return np.column_stack([z[:, 0], np.zeros(len(z))])
+    if z.shape[1] == 2:
+        return z
+    try:
+        from sklearn.manifold import TSNE
+    except ImportError as error:
+        raise ImportError('t-SNE of a latent_dim > 2 needs scikit-learn: pip install "sb3-dora[plots]"') from error
+    return TSNE(n_components=2, perplexity=min(30.0, (len(z) - 1) / 3), random_state=seed).fit_transform(z)
+
+
+def latent_scatter_points(
+    trace: pd.DataFrame, protocol: str = "iid", n_windows: int = 200, seed: int = 0
+) -> pd.DataFrame:
+    """The points of Fig. 3: ``n_windows`` windows drawn at random from a stationary protocol's trace.
+
+    :param trace: a trace with ``z_*`` columns (``record_latents=True``)
+    :param protocol: the protocol whose windows are drawn (the paper: IID test tasks)
+    :param n_windows: windows drawn (fewer if the trace is shorter; the paper: 200)
+    :param seed: seed of the draw and of t-SNE
+    :return: ``x``, ``y`` (``z`` or its t-SNE), ``task``, ``log_scale``
+    """
+    rows = trace[trace["protocol"] == protocol]
+    if rows.empty:
+        raise ValueError(f"The trace has no {protocol!r} rows: evaluate that protocol with record_latents=True.")
+    rows = rows.sample(n=min(n_windows, len(rows)), random_state=seed)
+    xy = two_dimensional(rows[latent_columns(rows)].to_numpy(), seed)
+    return pd.DataFrame(
+        {"x": xy[:, 0], "y": xy[:, 1], "task": rows["task_index"].to_numpy(), "log_scale": rows["log_scale"].to_numpy()}
+    )
+
+
+def tracking_points(trace: pd.DataFrame, protocol: str = "ns50") -> pd.DataFrame:
+    """The data of Fig. 4: the longest episode of a non-stationary protocol, step by step.
+
+    :param trace: a trace with ``z_*`` columns
+    :param protocol: a non-stationary protocol of the trace
+    :return: ``step``, ``parameter`` (the true ``u / U_MAX``), ``task_changed`` and the ``z_*`` columns
+    """
+    rows = trace[trace["protocol"] == protocol]
+    if rows.empty:
+        raise ValueError(f"The trace has no {protocol!r} rows: evaluate that protocol with record_latents=True.")
+    lengths = rows.groupby(["task", "episode"]).size()
+    task, episode = lengths.idxmax()
+    episode_rows = rows[(rows["task"] == task) & (rows["episode"] == episode)].sort_values("step")
+    points = episode_rows[["step", "task_changed", *latent_columns(rows)]].reset_index(drop=True)
+    points.insert(1, "parameter", episode_rows["log_scale"].to_numpy() / U_MAX)
+    return points
+
+
+def _save(fig: Any, path: str | os.PathLike) -> Path:
+    """Write a figure atomically (a finished PNG or none)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    fig.savefig(tmp, dpi=120, bbox_inches="tight", format="png")
+    os.replace(tmp, path)
+    _pyplot().close(fig)
+    return path
+
+
+def plot_latent_scatter(points: pd.DataFrame, path: str | os.PathLike, title: str = "") -> Path:
+    """Fig. 3: the latent scatter coloured by the true log-parameter.
+
+    :param points: from :func:`latent_scatter_points`
+    :param path: the PNG to write
+    :param title: the figure's title
+    :return: the path written
+    """
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(4.5, 4))
+    scatter = ax.scatter(points["x"], points["y"], c=points["log_scale"], cmap="viridis", s=14)
+    fig.colorbar(scatter, ax=ax, label="true log-parameter u")
+    ax.set(xlabel="z_0", ylabel="z_1", title=title or "Representations of IID test windows")
+    return _save(fig, path)
+
+
+def plot_tracking(points: pd.DataFrame, path: str | os.PathLike, title: str = "") -> Path:
+    """Fig. 4: ``z`` and the true parameter along one non-stationary episode.
+
+    :param points: from :func:`tracking_points`
+    :param path: the PNG to write
+    :param title: the figure's title
+    :return: the path written
+    """
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(7, 3))
+    ax.step(points["step"], points["parameter"], where="post", color="black", label="true u / 1.8")
+    for column in latent_columns(points):
+        ax.plot(points["step"], points[column], label=column)
+    ax.set(xlabel="step", ylabel="value", title=title or "Representation tracking in non-stationary dynamics")
+    ax.legend(loc="upper right", fontsize="small")
+    return _save(fig, path)
+
+
+def plot_debias(points: pd.DataFrame, path: str | os.PathLike, title: str = "", seed: int = 0) -> Path:
+    """Fig. 5: windows of several behaviour policies in unseen dynamics; colour: dynamics, marker: policy.
+
+    :param points: from :func:`sb3_dora.diagnostics.behaviour_latents`
+    :param path: the PNG to write
+    :param title: the figure's title
+    :param seed: seed of t-SNE (``latent_dim > 2``)
+    :return: the path written
+    """
+    plt = _pyplot()
+    xy = two_dimensional(points[latent_columns(points)].to_numpy(), seed)
+    fig, ax = plt.subplots(figsize=(4.5, 4))
+    markers = ["o", "^", "s", "D", "v", "P"]
+    for i, policy in enumerate(dict.fromkeys(points["policy"])):
+        mask = (points["policy"] == policy).to_numpy()
+        ax.scatter(
+            xy[mask, 0],
+            xy[mask, 1],
+            c=points.loc[mask, "log_scale"],
+            cmap="viridis",
+            vmin=points["log_scale"].min(),
+            vmax=points["log_scale"].max(),
+            marker=markers[i % len(markers)],
+            s=22,
+            label=str(policy),
+        )
+    ax.legend(title="behaviour policy", fontsize="small")
+    ax.set(xlabel="z_0", ylabel="z_1", title=title or "Debias check: policies in unseen dynamics")
+    return _save(fig, path)

@@ -1,0 +1,139 @@
+"""The one-command pipeline on a tiny preset: every stage's files, the cached second run, refused settings."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+from sb3_dora import DORA, pipeline
+from sb3_dora.cli import main
+
+#: A DORA config of the test's own: the env's entry and a preset small enough for seconds on a CPU.
+TINY_DORA_YAML = """
+DoraPendulumGravity-v0:
+  n_timesteps: 1000
+  policy: 'MlpPolicy'
+  dataset: data/none
+  beta: 1.0
+  encoder_steps: 1000
+presets:
+  tiny:
+    env: DoraPendulumGravity-v0
+    seeds: [0, 1]
+    collect:
+      tasks: [0, 9]
+      transitions: 300
+      sac:
+        learning_starts: 100
+        batch_size: 32
+        buffer_size: 1000
+        policy_kwargs:
+          net_arch: [16]
+    dora:
+      n_timesteps: 20
+      encoder_steps: 40
+      encoder_batch_size: 32
+      batch_size: 32
+      cql_n_actions: 2
+      device: cpu
+      policy_kwargs:
+        net_arch: [16]
+    evaluate:
+      protocols: [iid, ns10]
+      n_episodes: 1
+      max_episode_steps: 25
+"""
+
+
+@pytest.fixture(scope="module")
+def tiny_config(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    path = tmp_path_factory.mktemp("config") / "dora.yml"
+    path.write_text(TINY_DORA_YAML)
+    return path
+
+
+@pytest.fixture(scope="module")
+def finished_run(tiny_config: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("run")
+    pipeline.run(out, preset="tiny", config=tiny_config, n_jobs=1, progress_bar=False)
+    return out
+
+
+def test_a_run_writes_every_stage(finished_run: Path) -> None:
+    out = finished_run
+    settings = json.loads((out / "run.json").read_text())
+    assert settings["env_id"] == "DoraPendulumGravity-v0" and settings["seeds"] == [0, 1]
+    assert settings["dora"]["encoder_steps"] == 40 and settings["n_timesteps"] == 20
+    assert sorted(p.name for p in (out / "data").iterdir()) == ["task_00", "task_09"]
+    for seed in (0, 1):
+        model = DORA.load(out / "models" / f"seed_{seed}.zip")
+        assert model.num_timesteps == 20 and model.encoder_trained
+    results = pd.read_csv(out / "results.csv")
+    assert len(results) == 2 * 2 * 10  # seeds x protocols x test tasks
+    assert set(results["protocol"]) == {"iid", "ns10"} and results["normalized_return"].notna().all()
+    report = (out / "report.md").read_text()
+    assert "| DoraPendulumGravity-v0 | DORA |" in report and "ns10" in report and "IQM" in report
+    diagnostics = json.loads((out / "diagnostics.json").read_text())
+    assert set(diagnostics) == {"0", "1"}
+    assert {"policy_bias_ratio", "probe_r2_iid", "latency_ns10"} <= set(diagnostics["0"])
+    # The figures and the points they show.
+    for name in ("fig3_latent_scatter", "fig4_tracking", "fig5_debias"):
+        assert (out / "figures" / f"{name}.png").read_bytes()[:4] == b"\x89PNG"
+        assert f"figures/{name}.png" in report
+    iid_steps = int(results[(results.seed == 0) & (results.protocol == "iid")]["length"].sum())
+    assert len(pd.read_csv(out / "figures" / "fig3_latent_scatter.csv")) == min(200, iid_steps)
+    assert len(pd.read_csv(out / "figures" / "fig5_debias.csv")) == 5 * 2 * 20  # dynamics x policies x rollouts
+    assert pd.read_csv(out / "figures" / "fig4_tracking.csv")["task_changed"].sum() >= 1
+    assert not list(out.rglob(".*.tmp*"))  # no temporary left behind
+
+
+def test_a_second_run_reuses_the_finished_stages(
+    finished_run: Path, tiny_config: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    stamps = {p: p.stat().st_mtime_ns for p in [*finished_run.glob("models/*"), *finished_run.glob("eval/*")]}
+
+    def no_training(*args, **kwargs):
+        raise AssertionError("a finished stage ran again")
+
+    monkeypatch.setattr(DORA, "learn", no_training)
+    monkeypatch.setattr("sb3_dora.evaluation.run_protocol", no_training)
+    code = main(["run", "--preset", "tiny", "--config", str(tiny_config), "--out", str(finished_run), "--no-progress"])
+    assert code == 0
+    assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
+    printed = capsys.readouterr().out
+    assert "| DoraPendulumGravity-v0 | DORA |" in printed and f"report: {finished_run.resolve()}" in printed
+
+
+def test_stage_subcommands_and_refused_settings(
+    finished_run: Path, tiny_config: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # report alone rebuilds from the evaluations, reading the run's own settings.
+    (finished_run / "report.md").unlink()
+    assert main(["report", "--out", str(finished_run), "--seeds", "0"]) == 0
+    assert "seeds 0)" in (finished_run / "report.md").read_text()
+    # Other settings in the same folder are refused, naming what differs.
+    other = tiny_config.parent / "other.yml"
+    other.write_text(TINY_DORA_YAML.replace("encoder_steps: 40", "encoder_steps: 41"))
+    code = main(["run", "--preset", "tiny", "--config", str(other), "--out", str(finished_run)])
+    assert code == 1 and "other settings (they differ in: dora)" in capsys.readouterr().err
+    # A stage whose input is missing says which command makes it.
+    assert main(["train", "--preset", "tiny", "--config", str(tiny_config), "--out", str(tmp_path / "new")]) == 1
+    assert "sb3-dora run --out" in capsys.readouterr().err
+    assert main(["evaluate", "--out", str(tmp_path / "nothing")]) == 1
+    err = capsys.readouterr().err
+    assert "No model" in err or "not a run folder" in err
+
+
+def test_bad_presets_are_named(tiny_config: Path) -> None:
+    with pytest.raises(ValueError, match=r"Unknown preset 'huge'.*defines tiny"):
+        pipeline.resolve_settings(None, "huge", config=tiny_config)
+    packaged = pipeline.load_presets()
+    assert {"quickstart", "cpu", "paper"} <= set(packaged)
+    with pytest.raises(ValueError, match="names no env"):
+        pipeline.resolve_settings(None, "paper")
+    paper = pipeline.resolve_settings("DoraCheetahGravity-v0", "paper")
+    assert paper["dora"]["beta"] == 0.2 and paper["dora"]["encoder_steps"] == 2_000_000
+    assert paper["seeds"] == [0, 1, 2, 3, 4]

@@ -1,0 +1,34 @@
+"""rl-zoo3 trains and replays DORA through sb3_dora.zoo; a missing dataset says how to collect it."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("rl_zoo3", reason='the rl-zoo3 integration is an extra: pip install "sb3-dora[zoo]"')
+
+from sb3_dora import DORA
+from sb3_dora.zoo import main
+
+ENV = "DoraPendulumGravity-v0"
+
+
+def test_zoo_train_then_enjoy(random_collected: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    logs = tmp_path / "logs"
+    params = [f"dataset:'{random_collected}'", "encoder_steps:20", "batch_size:32", "cql_n_actions:2"]
+    argv = ["train", "--env", ENV, "--preset", "quickstart", "-n", "10", "-f", str(logs), "--eval-freq", "-1"]
+    main([*argv, "--seed", "0", "--device", "cpu", "-params", *params])
+    saved = logs / "dora" / f"{ENV}_1" / f"{ENV}.zip"
+    model = DORA.load(saved)
+    assert model.num_timesteps == 10 and model.policy.net_arch == [64, 64]  # the preset's network
+    capsys.readouterr()
+    main(["enjoy", "--env", ENV, "-f", str(logs), "--no-render", "-n", "60", "--device", "cpu"])
+    assert "Mean reward" in capsys.readouterr().out
+
+
+def test_zoo_train_without_dataset_says_how_to_collect(tmp_path: Path) -> None:
+    with pytest.raises(SystemExit, match=f"sb3-dora collect --env {ENV} --out data/{ENV}"):
+        main(["train", "--env", ENV, "-n", "10", "-f", str(tmp_path)])
+    with pytest.raises(SystemExit, match="Unknown preset 'huge'"):
+        main(["train", "--env", ENV, "--preset", "huge", "-f", str(tmp_path)])

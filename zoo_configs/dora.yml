@@ -1,0 +1,118 @@
+# DORA (SPEC 4-5, paper Table 4), rl-zoo format keyed by env id: the keys are DORA's constructor arguments, plus
+# rl-zoo's n_timesteps (CQL gradient steps) and the offline dataset's folder. rl-zoo3 reads it as it is:
+#   python -m sb3_dora.zoo train --algo dora --env DoraPendulumGravity-v0 --conf-file zoo_configs/dora.yml
+# The paper gives the encoder's budget (2,000,000 steps; 400,000 for Pendulum-gravity) but not the CQL stage's:
+# n_timesteps is OfflineRL-Kit's CQL default (1000 epochs x 1000 steps). It does not give the distortion kernel
+# width alpha nor the moving-average rate lambda either: the values below were chosen by
+# benchmarks/encoder_sweep.py (see benchmarks/RESULTS.md).
+DoraCheetahGravity-v0: &paper
+  n_timesteps: 1000000
+  policy: 'MlpPolicy'
+  dataset: data/DoraCheetahGravity-v0
+  beta: 0.2
+  history_len: 8
+  latent_dim: 2
+  encoder_steps: 2000000
+  encoder_batch_size: 256
+  encoder_lr: !!float 3e-4
+  distortion_alpha: 0.1
+  ema_lambda: 0.1
+  latent_std: 0.5
+  actor_lr: !!float 1e-4
+  critic_lr: !!float 3e-4
+  ent_coef_lr: !!float 1e-4
+  batch_size: 256
+  gamma: 0.99
+  tau: 0.005
+  cql_weight: 5.0
+  cql_temperature: 1.0
+  cql_n_actions: 10
+  policy_kwargs:
+    net_arch: [256, 256, 256]
+
+DoraCheetahDof-v0:
+  <<: *paper
+  dataset: data/DoraCheetahDof-v0
+  beta: 1.0
+
+DoraCheetahTorso-v0:
+  <<: *paper
+  dataset: data/DoraCheetahTorso-v0
+  beta: 1.0
+
+DoraHopperGravity-v0:
+  <<: *paper
+  dataset: data/DoraHopperGravity-v0
+  beta: 0.2
+
+DoraWalkerGravity-v0:
+  <<: *paper
+  dataset: data/DoraWalkerGravity-v0
+  beta: 1.0
+
+DoraPendulumGravity-v0:
+  <<: *paper
+  dataset: data/DoraPendulumGravity-v0
+  beta: 1.0
+  encoder_steps: 400000
+
+# Named presets of `sb3-dora run` (and of `python -m sb3_dora.zoo --preset NAME`): each replaces entries of the
+# env's settings above. rl-zoo ignores this key (it is not an env id).
+#   env:      the env id used when the command names none
+#   seeds:    training seeds (each seed trains and evaluates one model)
+#   collect:  tasks and transitions per task of the behaviour data; sac: entries replacing zoo_configs/sac.yml's
+#   dora:     entries replacing the env's DORA settings above
+#   evaluate: protocols (sb3_dora.evaluation.PROTOCOLS) and episodes per test task
+presets:
+  # The README's main job: minutes on a 2-core CPU. Smaller SAC and DORA networks, 4 training tasks.
+  quickstart:
+    env: DoraPendulumGravity-v0
+    seeds: [0]
+    collect:
+      tasks: [0, 3, 6, 9]
+      transitions: 12000
+      sac:
+        learning_starts: 1000
+        batch_size: 128
+        policy_kwargs:
+          net_arch: [64, 64]
+    dora:
+      n_timesteps: 10000
+      encoder_steps: 2000
+      batch_size: 128
+      cql_n_actions: 4
+      policy_kwargs:
+        net_arch: [64, 64]
+    evaluate:
+      # ns10 as well: the quickstart policy's episodes are short, a change every 10 steps shows in them.
+      protocols: [iid, ood, ns50, ns10]
+      n_episodes: 1
+  # About an hour on a 2-core CPU: all 10 training tasks, three seeds, all non-stationary protocols.
+  cpu:
+    env: DoraPendulumGravity-v0
+    seeds: [0, 1, 2]
+    collect:
+      transitions: 20000
+      sac:
+        learning_starts: 2000
+        batch_size: 128
+        policy_kwargs:
+          net_arch: [64, 64]
+    dora:
+      n_timesteps: 30000
+      encoder_steps: 20000
+      batch_size: 256
+      cql_n_actions: 10
+      policy_kwargs:
+        net_arch: [128, 128]
+    evaluate:
+      protocols: [iid, ood, ns50, ns30, ns10]
+      n_episodes: 1
+  # The paper's protocol: its budgets (zoo_configs/sac.yml and the entries above) and five seeds.
+  paper:
+    seeds: [0, 1, 2, 3, 4]
+    collect: {}
+    dora: {}
+    evaluate:
+      protocols: [iid, ood, ns50, ns30, ns10]
+      n_episodes: 1
