@@ -15,6 +15,7 @@ import argparse
 
 import gymnasium as gym
 import numpy as np
+import pandas as pd
 import torch as th
 
 import nonstationary_envs
@@ -22,7 +23,7 @@ from sb3_dora import DORA
 from sb3_dora.data import MultiTaskDataset
 from sb3_dora.data.collect import record_rollouts
 from sb3_dora.data.storage import TaskDataset, build_meta
-from sb3_dora.diagnostics import linear_probe_r2
+from sb3_dora.diagnostics import linear_probe_r2, policy_bias_ratio
 
 CONFIGS = {
     "no debias (beta=0)": dict(beta=0.0),
@@ -93,10 +94,14 @@ def main() -> None:
             z = [encode(model, d) for d in iid]
             u = [np.full(len(zi), d.log_scales[0]) for zi, d in zip(z, iid, strict=True)]
             r2 = linear_probe_r2(np.concatenate(z), np.concatenate(u))
-            means = np.array([[encode(model, d).mean(0) for d in pair] for pair in bias_sets])  # (5, 2, latent)
-            within = np.linalg.norm(means[:, 0] - means[:, 1], axis=-1).mean()
-            across = np.linalg.norm(means.mean(1)[:, None] - means.mean(1)[None], axis=-1).sum() / (5 * 4)
-            print(f"{name:<34} {seed:>4} {r2:>24.3f} {within / across:>18.3f}", flush=True)
+            points = pd.concat(
+                [
+                    pd.DataFrame(z, columns=[f"z_{d}" for d in range(z.shape[1])]).assign(task=k, policy=p)
+                    for k, pair in enumerate(bias_sets)
+                    for p, z in enumerate(encode(model, d) for d in pair)
+                ]
+            )
+            print(f"{name:<34} {seed:>4} {r2:>24.3f} {policy_bias_ratio(points):>18.3f}", flush=True)
 
 
 if __name__ == "__main__":

@@ -361,7 +361,7 @@ def _report_markdown(
         "",
         "Mean +- std over seeds of each seed's mean normalised return over the 10 test tasks of each protocol "
         "(`iid`, `ood`: stationary; `nsK`: a new task every K steps), and the interquartile mean with its 95% "
-        "stratified-bootstrap interval (rliable) over seeds x tasks.",
+        "stratified-bootstrap interval (rliable) over seeds x tasks (it resamples seeds: one seed gives a point).",
         "",
         table,
         "",

@@ -153,9 +153,10 @@ def plot_debias(points: pd.DataFrame, path: str | os.PathLike, title: str = "", 
     xy = two_dimensional(points[latent_columns(points)].to_numpy(), seed)
     fig, ax = plt.subplots(figsize=(4.5, 4))
     markers = ["o", "^", "s", "D", "v", "P"]
+    scatter = None
     for i, policy in enumerate(dict.fromkeys(points["policy"])):
         mask = (points["policy"] == policy).to_numpy()
-        ax.scatter(
+        scatter = ax.scatter(
             xy[mask, 0],
             xy[mask, 1],
             c=points.loc[mask, "log_scale"],
@@ -166,6 +167,7 @@ def plot_debias(points: pd.DataFrame, path: str | os.PathLike, title: str = "", 
             s=22,
             label=str(policy),
         )
+    fig.colorbar(scatter, ax=ax, label="true log-parameter u of the dynamics")
     ax.legend(title="behaviour policy", fontsize="small")
     ax.set(xlabel="z_0", ylabel="z_1", title=title or "Debias check: policies in unseen dynamics")
     return _save(fig, path)

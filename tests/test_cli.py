@@ -44,4 +44,4 @@ def test_inspect_fails_with_a_clear_message(
 def test_collect_rejects_bad_task_lists(capsys: pytest.CaptureFixture[str]) -> None:
     with pytest.raises(SystemExit):
         main(["collect", "--env", "DoraPendulumGravity-v0", "--out", "x", "--tasks", "a,b"])
-    assert "expected task indices such as 0,1,2" in capsys.readouterr().err
+    assert "expected comma-separated integers such as 0,1,2" in capsys.readouterr().err
