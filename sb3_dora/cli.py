@@ -88,7 +88,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
             print(f"model: {pipeline.train_stage(out, settings, seed, progress_bar=progress).resolve()}")
     if args.command in ("run", "evaluate"):
         for seed in settings["seeds"]:
-            episodes, _ = pipeline.evaluate_stage(out, settings, seed)
+            episodes, _ = pipeline.evaluate_stage(out, settings, seed, progress_bar=progress)
             print(f"evaluation: {episodes.resolve()}")
     if args.command in ("run", "report"):
         report = pipeline.report_stage(out, settings)

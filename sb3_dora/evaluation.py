@@ -18,6 +18,7 @@ import gymnasium as gym
 import numpy as np
 import pandas as pd
 import torch as th
+from tqdm.auto import tqdm
 
 import nonstationary_envs
 
@@ -168,6 +169,7 @@ def evaluate(
     max_episode_steps: int | None = None,
     label: str = "DORA",
     record_latents: bool = False,
+    progress_bar: bool = False,
 ) -> tuple[pd.DataFrame, pd.DataFrame | None]:
     """Evaluate a model under several protocols, with normalised returns.
 
@@ -180,6 +182,7 @@ def evaluate(
     :param max_episode_steps: shorter episodes (quick checks only; the paper uses 1000 steps)
     :param label: the method's name in the ``method`` column
     :param record_latents: also return the per-step trace of ``z`` (see :func:`run_protocol`)
+    :param progress_bar: show a progress bar over the protocols
     :return: one row per episode, with ``env_id``, ``method``, ``seed``, ``normalized_return``, ``r_min``,
         ``r_max``; and the traces of all protocols (or None)
     :raises ValueError: without a return range, or for an unknown protocol
@@ -190,7 +193,7 @@ def evaluate(
             raise ValueError("Pass return_range=(R_min, R_max) of the offline datasets (the model has no dataset).")
         return_range = dataset.return_range()
     frames, traces = [], []
-    for protocol in protocols:
+    for protocol in tqdm(protocols, desc=f"evaluate seed {seed}", unit="protocol", disable=not progress_bar):
         episodes, trace = run_protocol(model, env_id, protocol, n_episodes, seed, max_episode_steps, record_latents)
         frames.append(episodes)
         if trace is not None:

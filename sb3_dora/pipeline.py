@@ -34,7 +34,6 @@ from typing import Any
 import pandas as pd
 import yaml
 from stable_baselines3.common.logger import configure
-from tqdm.auto import tqdm
 
 from sb3_dora.config import default_config_path, load_hyperparams
 
@@ -216,7 +215,7 @@ def eval_paths(out: Path, seed: int) -> tuple[Path, Path]:
     return out / "eval" / f"seed_{seed}_episodes.csv", out / "eval" / f"seed_{seed}_trace.csv"
 
 
-def evaluate_stage(out: Path, settings: dict[str, Any], seed: int) -> tuple[Path, Path]:
+def evaluate_stage(out: Path, settings: dict[str, Any], seed: int, progress_bar: bool = True) -> tuple[Path, Path]:
     """Stage 3: evaluate one seed's model under the preset's protocols (skipped when done).
 
     The evaluation seed is the training seed, so each seed meets other initial states and task changes.
@@ -246,6 +245,7 @@ def evaluate_stage(out: Path, settings: dict[str, Any], seed: int) -> tuple[Path
         seed=seed,
         max_episode_steps=spec.get("max_episode_steps"),
         record_latents=True,
+        progress_bar=progress_bar,
     )
     _write_csv(trace, trace_path)  # the episodes file last: its presence marks the stage as finished
     _write_csv(episodes, episodes_path)
@@ -427,8 +427,8 @@ def run(
     collect_stage(out, settings, n_jobs=n_jobs, progress_bar=progress_bar)
     for seed in settings["seeds"]:
         train_stage(out, settings, seed, progress_bar=progress_bar)
-    for seed in tqdm(settings["seeds"], desc="evaluate", unit="seed", disable=not progress_bar):
-        evaluate_stage(out, settings, seed)
+    for seed in settings["seeds"]:
+        evaluate_stage(out, settings, seed, progress_bar=progress_bar)
     return report_stage(out, settings)
 
 
