@@ -252,13 +252,14 @@ def evaluate_stage(out: Path, settings: dict[str, Any], seed: int, progress_bar:
     return episodes_path, trace_path
 
 
-def _behaviour_policies(data: Path) -> dict[str, Any]:
-    """The saved SAC models of the first and the last training task: two behaviour policies of the data."""
+def _behaviour_policies(data: Path) -> dict[str, Any] | None:
+    """The saved SAC models of the first and the last training task: two behaviour policies of the data
+    (None when the data holds fewer than two, e.g. data collected elsewhere)."""
     from stable_baselines3 import SAC
 
     folders = sorted(p for p in data.glob("task_*") if (p / "sac_model.zip").is_file())
     if len(folders) < 2:
-        raise ValueError(f"The debias study needs the SAC models of two tasks in {data}; found {len(folders)}.")
+        return None
     policies = {}
     for folder in (folders[0], folders[-1]):
         sac = SAC.load(folder / "sac_model.zip", device="cpu")
@@ -266,17 +267,19 @@ def _behaviour_policies(data: Path) -> dict[str, Any]:
     return policies
 
 
-def seed_diagnostics(model: Any, trace: pd.DataFrame, points: pd.DataFrame) -> dict[str, Any]:
+def seed_diagnostics(model: Any, trace: pd.DataFrame, points: pd.DataFrame | None) -> dict[str, Any]:
     """The encoder diagnostics of one seed.
 
     :param model: the trained model
     :param trace: its evaluation trace
-    :param points: its debias-study points (:func:`sb3_dora.diagnostics.behaviour_latents`)
+    :param points: its debias-study points (:func:`sb3_dora.diagnostics.behaviour_latents`), or None
     :return: probe R2 per stationary protocol, the policy-bias ratio, adaptation latencies per non-stationary one
     """
     from sb3_dora import diagnostics
 
-    result: dict[str, Any] = {"policy_bias_ratio": diagnostics.policy_bias_ratio(points)}
+    result: dict[str, Any] = {}
+    if points is not None:
+        result["policy_bias_ratio"] = diagnostics.policy_bias_ratio(points)
     z_cols = diagnostics.latent_columns(trace)
     for protocol, rows in trace.groupby("protocol", sort=False):
         if rows["task_changed"].any():
@@ -328,7 +331,9 @@ def report_stage(out: Path, settings: dict[str, Any], seeds: Sequence[int] | Non
     diagnostics: dict[str, Any] = {}
     for seed in seeds:
         model = DORA.load(model_path(out, seed), device="cpu")
-        points = behaviour_latents(model.policy.context_encoder, env_id, policies, seed=seed)
+        points = (
+            None if policies is None else behaviour_latents(model.policy.context_encoder, env_id, policies, seed=seed)
+        )
         diagnostics[str(seed)] = seed_diagnostics(model, traces[seed], points)
         if seed == seeds[0]:  # the figures show the first seed, as the paper's show one run
             scatter = plotting.latent_scatter_points(traces[seed], "iid", seed=seed)
@@ -339,8 +344,9 @@ def report_stage(out: Path, settings: dict[str, Any], seeds: Sequence[int] | Non
                 tracking = plotting.tracking_points(traces[seed], ns)
                 _write_csv(tracking, figures / "fig4_tracking.csv")
                 plotting.plot_tracking(tracking, figures / "fig4_tracking.png", f"{env_id}: {ns} episode")
-            _write_csv(points, figures / "fig5_debias.csv")
-            plotting.plot_debias(points, figures / "fig5_debias.png", f"{env_id}: debias check")
+            if points is not None:
+                _write_csv(points, figures / "fig5_debias.csv")
+                plotting.plot_debias(points, figures / "fig5_debias.png", f"{env_id}: debias check")
     _write_atomic(out / "diagnostics.json", json.dumps(diagnostics, indent=2))
     return _write_atomic(out / "report.md", _report_markdown(settings, seeds, results, table, diagnostics, figures))
 
@@ -398,6 +404,8 @@ def _report_markdown(
     ):
         if (figures / name).is_file():
             lines += [f"![{caption}](figures/{name})", ""]
+        elif name.startswith("fig5"):
+            lines += ["Fig. 5 and the policy-bias ratio need the SAC models of two tasks in the data (none here).", ""]
     lines += ["## Settings", "", "```yaml", yaml.safe_dump(settings, sort_keys=False).rstrip(), "```", ""]
     return "\n".join(lines)
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import pandas as pd
@@ -137,3 +138,16 @@ def test_bad_presets_are_named(tiny_config: Path) -> None:
     paper = pipeline.resolve_settings("DoraCheetahGravity-v0", "paper")
     assert paper["dora"]["beta"] == 0.2 and paper["dora"]["encoder_steps"] == 2_000_000
     assert paper["seeds"] == [0, 1, 2, 3, 4]
+
+
+def test_report_without_behaviour_models_skips_the_debias_study(finished_run: Path, tmp_path: Path) -> None:
+    run = tmp_path / "copy"
+    shutil.copytree(finished_run, run)
+    for path in [*run.glob("data/task_*/sac_model.zip"), *run.glob("figures/fig5_*")]:
+        path.unlink()
+    main(["report", "--out", str(run)])
+    assert "Fig. 5 and the policy-bias ratio need the SAC models" in (run / "report.md").read_text()
+    assert "policy_bias_ratio" not in json.loads((run / "diagnostics.json").read_text())["0"]
+    assert (run / "figures" / "fig3_latent_scatter.png").is_file() and not (
+        run / "figures" / "fig5_debias.png"
+    ).exists()
