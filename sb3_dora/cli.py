@@ -67,8 +67,8 @@ def _run_settings(args: argparse.Namespace) -> tuple[Path, dict]:
     from sb3_dora import pipeline
 
     out = Path(args.out)
-    if args.command != "run" and (out / pipeline.RUN_FILE).is_file() and args.preset is None and args.env is None:
-        settings = pipeline.read_settings(out)
+    if args.command != "run" and args.preset is None and args.env is None:
+        settings = pipeline.read_settings(out)  # a stage of an existing run (raises if DIR is not one)
         if args.seeds is not None:
             settings["seeds"] = args.seeds
         return out, settings

@@ -124,8 +124,8 @@ def test_stage_subcommands_and_refused_settings(
     assert main(["train", "--preset", "tiny", "--config", str(tiny_config), "--out", str(tmp_path / "new")]) == 1
     assert "sb3-dora run --out" in capsys.readouterr().err
     assert main(["evaluate", "--out", str(tmp_path / "nothing")]) == 1
-    err = capsys.readouterr().err
-    assert "No model" in err or "not a run folder" in err
+    assert "is not a run folder (no run.json)" in capsys.readouterr().err
+    assert not (tmp_path / "nothing").exists()  # a failed stage leaves nothing behind
 
 
 def test_bad_presets_are_named(tiny_config: Path) -> None:

@@ -99,8 +99,8 @@ presets:
         policy_kwargs:
           net_arch: [64, 64]
     dora:
-      n_timesteps: 30000
-      encoder_steps: 20000
+      n_timesteps: 15000
+      encoder_steps: 10000
       batch_size: 256
       cql_n_actions: 10
       policy_kwargs:
