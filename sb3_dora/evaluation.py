@@ -114,49 +114,63 @@ def run_protocol(
     seeds = [seed * 100_000 + 1000 * e + k for k, e in runs]
     first = [env.reset(seed=s, options={"task": k}) for env, s, (k, _) in zip(envs, seeds, runs, strict=True)]
     obs = np.stack([o for o, _ in first])
-    current = [dict(info["task"]) for _, info in first]
     n = len(envs)
+    task_index = np.array([info["task"]["index"] for _, info in first])  # the task that produced obs
+    log_scale = np.array([info["task"]["log_scale"] for _, info in first])
     returns, lengths, changes = np.zeros(n), np.zeros(n, dtype=np.int64), np.zeros(n, dtype=np.int64)
     active = np.ones(n, dtype=bool)
     changed = np.zeros(n, dtype=bool)
     state, episode_start = None, np.ones(n, dtype=bool)
-    trace: list[dict[str, Any]] = []
+    steps: list[dict[str, np.ndarray]] = []  # the trace, one batch of active episodes per step
     while active.any():
         actions, state = model.predict(obs, state=state, episode_start=episode_start, deterministic=True)
         episode_start = np.zeros(n, dtype=bool)
-        z = _latent_of(model, state[0]) if record_latents and state is not None else None
-        for i in np.flatnonzero(active):
-            if z is not None:
-                row = {"protocol": protocol.name, "task": runs[i][0], "episode": runs[i][1], "step": int(lengths[i])}
-                row.update(task_index=current[i]["index"], log_scale=current[i]["log_scale"])
-                row["task_changed"] = bool(changed[i])
-                row.update({f"z_{d}": float(v) for d, v in enumerate(z[i])})
-                trace.append(row)
+        live = np.flatnonzero(active)
+        z = _latent_of(model, state[0][live]) if record_latents else None
+        if z is not None:
+            steps.append(
+                {"run": live, "step": lengths[live].copy(), "task_index": task_index[live].copy()}
+                | {"log_scale": log_scale[live].copy(), "task_changed": changed[live].copy(), "z": z}
+            )
+        for i in live:
             next_obs, reward, terminated, truncated, info = envs[i].step(actions[i])
             returns[i] += float(reward)
             lengths[i] += 1
             # The change happens before the step's physics: the next observation is the new task's first.
             changed[i] = bool(info.get("task_changed", False))
             changes[i] += changed[i]
-            current[i] = dict(info["task"])
+            task_index[i], log_scale[i] = info["task"]["index"], info["task"]["log_scale"]
             obs[i] = next_obs
             active[i] = not (terminated or truncated)
     for env in envs:
         env.close()
+    run_task, run_episode = np.array([k for k, _ in runs]), np.array([e for _, e in runs])
     episodes = pd.DataFrame(
         {
             "protocol": protocol.name,
             "split": protocol.split,
             "change_every": protocol.change_every,
-            "task": [k for k, _ in runs],
-            "log_scale": [tasks[k].log_scale for k, _ in runs],
-            "episode": [e for _, e in runs],
+            "task": run_task,
+            "log_scale": [tasks[k].log_scale for k in run_task],
+            "episode": run_episode,
             "return": returns,
             "length": lengths,
             "task_changes": changes,
         }
     )
-    return episodes, (pd.DataFrame(trace) if record_latents and trace else None)
+    if not steps:
+        return episodes, None
+    columns = {key: np.concatenate([step[key] for step in steps]) for key in steps[0]}
+    trace = pd.DataFrame(
+        {
+            "protocol": protocol.name,
+            "task": run_task[columns["run"]],
+            "episode": run_episode[columns["run"]],
+            **{key: columns[key] for key in ("step", "task_index", "log_scale", "task_changed")},
+            **{f"z_{d}": columns["z"][:, d] for d in range(columns["z"].shape[1])},
+        }
+    )
+    return episodes, trace
 
 
 def evaluate(
