@@ -35,28 +35,23 @@ import pandas as pd
 import yaml
 from stable_baselines3.common.logger import configure
 
+from sb3_dora.atomic import written_atomically
 from sb3_dora.config import default_config_path, load_hyperparams
 
-#: Keys of a dora.yml env entry that are not DORA constructor arguments.
-ZOO_ONLY_KEYS = ("n_timesteps", "dataset")
 RUN_FILE = "run.json"
 #: SB3 logger outputs of the training stage: TensorBoard's only where it is installed (it is not a dependency).
 LOG_FORMATS = ["csv", "tensorboard"] if importlib.util.find_spec("tensorboard") else ["csv"]
 
 
 def _write_atomic(path: Path, text: str) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    with written_atomically(path) as tmp:
+        tmp.write_text(text)
     return path
 
 
 def _write_csv(frame: pd.DataFrame, path: Path) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    frame.to_csv(tmp, index=False)
-    os.replace(tmp, path)
+    with written_atomically(path) as tmp:
+        frame.to_csv(tmp, index=False)
     return path
 
 
@@ -203,10 +198,8 @@ def train_stage(out: Path, settings: dict[str, Any], seed: int, progress_bar: bo
     model = DORA(dataset=out / "data", seed=seed, **copy.deepcopy(settings["dora"]))
     model.set_logger(configure(str(log_path(out, seed)), LOG_FORMATS))
     model.learn(settings["n_timesteps"], progress_bar=progress_bar)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp.zip")
-    model.save(tmp)
-    os.replace(tmp, path)
+    with written_atomically(path) as tmp:
+        model.save(tmp)
     return path
 
 

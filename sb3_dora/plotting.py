@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from sb3_dora.atomic import written_atomically
 from sb3_dora.diagnostics import latent_columns
 
 #: The largest |u| of any split: the true parameter is plotted as u / U_MAX, in [-1, 1] like tanh's z.
@@ -97,13 +98,10 @@ def tracking_points(trace: pd.DataFrame, protocol: str = "ns50") -> pd.DataFrame
 
 def _save(fig: Any, path: str | os.PathLike) -> Path:
     """Write a figure atomically (a finished PNG or none)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    fig.savefig(tmp, dpi=120, bbox_inches="tight", format="png")
-    os.replace(tmp, path)
+    with written_atomically(path) as tmp:
+        fig.savefig(tmp, dpi=120, bbox_inches="tight", format="png")
     _pyplot().close(fig)
-    return path
+    return Path(path)
 
 
 def plot_latent_scatter(points: pd.DataFrame, path: str | os.PathLike, title: str = "") -> Path:
