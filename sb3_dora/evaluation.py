@@ -92,7 +92,8 @@ def run_protocol(
     Episode ``e`` of task ``k`` starts in task ``k`` from ``reset(seed=seed * 100_000 + 1000 * e + k)``, so
     every method meets the same initial states and, in non-stationary protocols, the same task changes.
 
-    :param model: anything with RecurrentPPO's ``predict(obs, state, episode_start, deterministic)``
+    :param model: anything with RecurrentPPO's ``predict(obs, state, episode_start, deterministic)``; a model whose
+        ``observe_task`` is true (the oracle) gets envs made with ``observe_task=True``
     :param env_id: a registered family id
     :param protocol: a name of :data:`PROTOCOLS` or a :class:`Protocol`
     :param n_episodes: episodes per task
@@ -108,6 +109,8 @@ def run_protocol(
     tasks = nonstationary_envs.task_set(env_id, protocol.split)
     runs = [(k, e) for k in range(len(tasks)) for e in range(n_episodes)]
     make_kwargs: dict[str, Any] = {"split": protocol.split, "change_every": protocol.change_every}
+    if getattr(model, "observe_task", False):  # the oracle: its observations carry the true task parameter
+        make_kwargs["observe_task"] = True
     if max_episode_steps is not None:
         make_kwargs["max_episode_steps"] = max_episode_steps
     envs = [gym.make(env_id, **make_kwargs) for _ in runs]

@@ -90,6 +90,8 @@ def test_mixed_families_and_duplicate_indices_are_refused() -> None:
         MultiTaskDataset([synthetic_task(0, [3], [True])], history_len=0)
 
 
-def test_sampling_limit_draws_from_the_first_transitions(dataset: MultiTaskDataset) -> None:
-    t = dataset.sample_indices(500, np.random.default_rng(0), limit=2)
-    assert set(t) == {0, 1, 8, 9}
+def test_replay_order_and_growing_buffer(dataset: MultiTaskDataset) -> None:
+    # Whole episodes, round-robin over the tasks: task 0's first, task 1's first, then task 0's second.
+    assert dataset.replay_order().tolist() == [0, 1, 2, 8, 9, 10, 11, 3, 4, 5, 6, 7]
+    t = dataset.sample_indices(500, np.random.default_rng(0), buffer_size=5)
+    assert set(t) == {0, 1, 2, 8, 9}

@@ -16,6 +16,8 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+import nonstationary_envs
+
 from sb3_dora.data.storage import DatasetError, TaskDataset, load_task_dataset
 
 
@@ -46,9 +48,11 @@ class MultiTaskDataset:
 
     :param tasks: the tasks' datasets, of one env family, with distinct task indices and identical spaces
     :param history_len: ``H``, the number of tokens in a window
+    :param observe_task: append each transition's task parameter ``u`` to its observations (the ``oracle``
+        reference row; the data as ``gymnasium.make(id, observe_task=True)`` would have produced them)
     """
 
-    def __init__(self, tasks: Sequence[TaskDataset], history_len: int = 8) -> None:
+    def __init__(self, tasks: Sequence[TaskDataset], history_len: int = 8, observe_task: bool = False) -> None:
         if not tasks:
             raise DatasetError("A multi-task dataset needs at least one task dataset.")
         if int(history_len) < 1:
@@ -73,6 +77,7 @@ class MultiTaskDataset:
                 raise DatasetError(f"Task {task.task_index} has other spaces than task {first.task_index}.")
 
         self.history_len = int(history_len)
+        self.observe_task = bool(observe_task)
         self.tasks = list(tasks)
         self.env_id = first.env_id
         self.observation_space: gym.spaces.Box = first.observation_space
@@ -84,16 +89,21 @@ class MultiTaskDataset:
         def cat(key: str, dtype: Any) -> np.ndarray:
             return np.concatenate([t.arrays[key] for t in tasks]).astype(dtype, copy=False)
 
-        self.observations = cat("observations", np.float32).reshape(-1, self.obs_dim)
-        self.actions = cat("actions", np.float32).reshape(-1, self.act_dim)
-        self.rewards = cat("rewards", np.float32)
-        self.next_observations = cat("next_observations", np.float32).reshape(-1, self.obs_dim)
-        self.terminated = cat("terminated", bool)
-        self.truncated = cat("truncated", bool)
-
         self.counts = np.array([len(t) for t in tasks], dtype=np.int64)
         self.offsets = np.concatenate([[0], np.cumsum(self.counts)[:-1]]).astype(np.int64)
         self.task_ids = np.repeat(np.arange(len(tasks)), self.counts)
+        base_obs_dim = int(np.prod(first.observation_space.shape))
+        self.observations = cat("observations", np.float32).reshape(-1, base_obs_dim)
+        self.actions = cat("actions", np.float32).reshape(-1, self.act_dim)
+        self.rewards = cat("rewards", np.float32)
+        self.next_observations = cat("next_observations", np.float32).reshape(-1, base_obs_dim)
+        self.terminated = cat("terminated", bool)
+        self.truncated = cat("truncated", bool)
+        if self.observe_task:
+            u = self.log_scales[self.task_ids].astype(np.float32)[:, None]
+            self.observations = np.concatenate([self.observations, u], axis=1)
+            self.next_observations = np.concatenate([self.next_observations, u], axis=1)
+            self.observation_space = nonstationary_envs.task_observation_space(self.observation_space)
         # Each transition's episode start, so that a window can stop at it without a Python loop per sample.
         # An episode starts after a finished transition and at each task's first transition (a task's
         # unfinished last episode never runs into the next task).
@@ -104,14 +114,15 @@ class MultiTaskDataset:
         self._positions = np.arange(-self.history_len + 1, 1, dtype=np.int64)
 
     @classmethod
-    def load(cls, path: str | os.PathLike, history_len: int = 8) -> MultiTaskDataset:
+    def load(cls, path: str | os.PathLike, history_len: int = 8, observe_task: bool = False) -> MultiTaskDataset:
         """Load a folder written by ``sb3-dora collect``.
 
         :param path: the dataset folder
         :param history_len: ``H``
+        :param observe_task: append the task parameter ``u`` to the observations (the oracle's input)
         :return: the validated multi-task dataset
         """
-        return cls(load_task_datasets(path), history_len=history_len)
+        return cls(load_task_datasets(path), history_len=history_len, observe_task=observe_task)
 
     @property
     def n_tasks(self) -> int:
@@ -173,29 +184,48 @@ class MultiTaskDataset:
         last = np.concatenate([self.next_observations[t], self.actions[t]], axis=-1)[:, None]
         return np.concatenate([self._history(t, self.history_len - 1), last], axis=1)
 
-    def sample_indices(self, batch_size: int, rng: np.random.Generator, limit: int | None = None) -> np.ndarray:
+    def replay_order(self) -> np.ndarray:
+        """Every transition in the order the DORA authors' encoder buffer receives them: whole episodes,
+        round-robin over the tasks (each task's first episode, then each task's second, ...).
+
+        :return: global transition indices, a permutation of ``range(len(self))``
+        """
+        starts = np.flatnonzero(self.episode_start == np.arange(len(self)))
+        task_of = self.task_ids[starts]
+        # The episode's rank within its task (tasks are contiguous and ordered: count from the task's first).
+        rank = np.arange(len(starts)) - np.searchsorted(task_of, task_of)
+        ends = np.append(starts[1:], len(self))
+        episodes = sorted(range(len(starts)), key=lambda e: (rank[e], task_of[e]))
+        return np.concatenate([np.arange(starts[e], ends[e]) for e in episodes])
+
+    def sample_indices(self, batch_size: int, rng: np.random.Generator, buffer_size: int | None = None) -> np.ndarray:
         """Transition indices drawn as Algorithm 1 does: a task uniformly, then a transition uniformly within it.
 
         :param batch_size: number of indices
         :param rng: the random generator
-        :param limit: draw only from the first ``limit`` transitions of each task (None: all of them)
+        :param buffer_size: draw uniformly from the first ``buffer_size`` transitions of :meth:`replay_order`
+            instead (the authors' growing encoder buffer); None: the whole dataset, task first
         :return: global transition indices, shape ``(batch_size,)``
         """
+        if buffer_size is not None:
+            if not hasattr(self, "_replay_order"):
+                self._replay_order = self.replay_order()
+            size = min(max(int(buffer_size), 1), len(self))
+            return self._replay_order[rng.integers(size, size=batch_size)]
         task = rng.integers(self.n_tasks, size=batch_size)
-        counts = self.counts if limit is None else np.clip(self.counts, None, max(int(limit), 1))
-        return self.offsets[task] + (rng.random(batch_size) * counts[task]).astype(np.int64)
+        return self.offsets[task] + (rng.random(batch_size) * self.counts[task]).astype(np.int64)
 
     def sample_windows(
-        self, batch_size: int, rng: np.random.Generator, limit: int | None = None
+        self, batch_size: int, rng: np.random.Generator, buffer_size: int | None = None
     ) -> tuple[np.ndarray, np.ndarray]:
         """A batch for encoder training (Algorithm 1).
 
         :param batch_size: number of windows
         :param rng: the random generator
-        :param limit: draw only from the first ``limit`` transitions of each task (None: all of them)
+        :param buffer_size: see :meth:`sample_indices`
         :return: windows of shape ``(B, H, token_dim)`` and their task ids ``(B,)``
         """
-        t = self.sample_indices(batch_size, rng, limit)
+        t = self.sample_indices(batch_size, rng, buffer_size)
         return self.windows(t), self.task_ids[t]
 
     def sample_transitions(self, batch_size: int, rng: np.random.Generator) -> dict[str, np.ndarray]:

@@ -38,12 +38,15 @@ from tqdm.auto import tqdm
 
 from sb3_dora.data.dataset import MultiTaskDataset
 from sb3_dora.dora.policies import DoraPolicy, DoraState
+from sb3_dora.encoders.base import resolve_encoder_class
 from sb3_dora.encoders.dora import DoraEncoder
 
 SelfDORA = TypeVar("SelfDORA", bound="DORA")
 
 #: Transitions labelled with z per batched encoder pass (bounded memory for large datasets).
 LABEL_CHUNK = 8192
+#: The DORA authors' encoder buffer holds this many transitions before the first encoder step.
+AUTHORS_BUFFER_START = 20_000
 
 
 class _GradientStepProgressBar(BaseCallback):
@@ -97,12 +100,18 @@ class DORA(BaseAlgorithm):
     :param critic_task_mean_noise: the authors' code variant (off by default, None): condition the critics on
         the per-task mean ``z`` plus Gaussian noise of this standard deviation (authors: 0.005) instead of the
         transition's own ``z``
-    :param authors_growing_buffer: the authors' code variant (off by default): the encoder's windows are drawn,
-        at encoder step ``k``, from only the first ``k`` transitions of each task (their encoder buffer grows by
-        one replayed transition per update)
+    :param encoder_max_grad_norm: clip the encoder's gradient norm at this value before each step (None: no
+        clipping; the authors' code: 1.0)
+    :param authors_growing_buffer: the authors' code variant (off by default): at encoder step ``k`` the windows
+        are drawn uniformly from the first ``20,000 + k`` transitions of
+        :meth:`~sb3_dora.data.MultiTaskDataset.replay_order` (whole episodes, round-robin over the tasks): their
+        encoder buffer starts with 20,000 transitions and receives one more per update
     :param authors_cql_logsumexp: the authors' code variant (off by default), inherited from a bug of
         OfflineRL-Kit as they ran it: the CQL logsumexp runs over the 3 kinds of sampled action (random, pi(s),
         pi(s')) for each sample index, then averages, instead of over all ``3 * cql_n_actions`` actions
+    :param observe_task: train and act on observations with the true task parameter ``u`` appended (the
+        ``oracle`` reference row, with ``latent_dim=0`` and :class:`~sb3_dora.encoders.NoContextEncoder`): the
+        dataset's observations get their task's ``u``, and evaluation makes its envs with ``observe_task=True``
     :param policy_kwargs: keyword arguments of the policy: ``net_arch``, ``activation_fn``, ``n_critics``,
         ``context_encoder_class``, ``context_encoder_kwargs``
     :param tensorboard_log: folder of TensorBoard logs, or None
@@ -140,8 +149,10 @@ class DORA(BaseAlgorithm):
         cql_n_actions: int = 10,
         target_entropy: str | float = "auto",
         critic_task_mean_noise: float | None = None,
+        encoder_max_grad_norm: float | None = None,
         authors_growing_buffer: bool = False,
         authors_cql_logsumexp: bool = False,
+        observe_task: bool = False,
         policy_kwargs: dict[str, Any] | None = None,
         tensorboard_log: str | None = None,
         verbose: int = 0,
@@ -180,8 +191,10 @@ class DORA(BaseAlgorithm):
         self.cql_n_actions = int(cql_n_actions)
         self.target_entropy = target_entropy
         self.critic_task_mean_noise = critic_task_mean_noise
+        self.encoder_max_grad_norm = encoder_max_grad_norm
         self.authors_growing_buffer = bool(authors_growing_buffer)
         self.authors_cql_logsumexp = bool(authors_cql_logsumexp)
+        self.observe_task = bool(observe_task)
         self.encoder_trained = False
         self.dataset: MultiTaskDataset | None = None
         self._labels: dict[str, th.Tensor] | None = None
@@ -202,10 +215,10 @@ class DORA(BaseAlgorithm):
         :raises ValueError: if its spaces differ from the env's or the model's
         """
         if isinstance(dataset, MultiTaskDataset):
-            if dataset.history_len != self.history_len:
-                dataset = MultiTaskDataset(dataset.tasks, history_len=self.history_len)
+            if (dataset.history_len, dataset.observe_task) != (self.history_len, self.observe_task):
+                dataset = MultiTaskDataset(dataset.tasks, self.history_len, observe_task=self.observe_task)
         else:
-            dataset = MultiTaskDataset.load(dataset, history_len=self.history_len)
+            dataset = MultiTaskDataset.load(dataset, history_len=self.history_len, observe_task=self.observe_task)
         for name in ("observation_space", "action_space"):
             ours = getattr(self, name, None)
             theirs = getattr(dataset, name)
@@ -224,8 +237,8 @@ class DORA(BaseAlgorithm):
         self.set_random_seed(self.seed)
         self._rng = np.random.default_rng(self.seed)
         policy_kwargs = dict(self.policy_kwargs)
-        encoder_class = policy_kwargs.get("context_encoder_class", DoraEncoder)
-        if isinstance(encoder_class, type) and issubclass(encoder_class, DoraEncoder):
+        encoder_class = resolve_encoder_class(policy_kwargs.get("context_encoder_class", DoraEncoder))
+        if issubclass(encoder_class, DoraEncoder):
             # DORA's own hyperparameters reach its encoder unless the user set them there.
             encoder_kwargs = dict(policy_kwargs.get("context_encoder_kwargs") or {})
             for key, value in (
@@ -243,7 +256,9 @@ class DORA(BaseAlgorithm):
             latent_dim=self.latent_dim,
             **policy_kwargs,
         ).to(self.device)
-        self.encoder_optimizer = th.optim.Adam(self.policy.context_encoder.parameters(), lr=self.encoder_lr)
+        encoder_parameters = list(self.policy.context_encoder.parameters())
+        # An encoder without parameters (no context) has nothing to optimise.
+        self.encoder_optimizer = th.optim.Adam(encoder_parameters, lr=self.encoder_lr) if encoder_parameters else None
         self.actor_optimizer = th.optim.Adam(self.policy.actor.parameters(), lr=self.actor_lr)
         self.critic_optimizer = th.optim.Adam(self.policy.critic.parameters(), lr=self.critic_lr)
         self.log_ent_coef = th.zeros(1, device=self.device, requires_grad=True)
@@ -255,7 +270,9 @@ class DORA(BaseAlgorithm):
         return [*super()._excluded_save_params(), "dataset", "_labels", "_rng"]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
-        optimizers = ["encoder_optimizer", "actor_optimizer", "critic_optimizer", "ent_coef_optimizer"]
+        optimizers = ["actor_optimizer", "critic_optimizer", "ent_coef_optimizer"]
+        if self.encoder_optimizer is not None:
+            optimizers.insert(0, "encoder_optimizer")
         return ["policy", *optimizers], ["log_ent_coef"]
 
     def _init_callback(self, callback: MaybeCallback, progress_bar: bool = False) -> BaseCallback:
@@ -358,6 +375,9 @@ class DORA(BaseAlgorithm):
     def train_encoder(self, steps: int, log_interval: int = 1000, progress_bar: bool = False) -> None:
         """Stage 1: train the context encoder with its representation loss, then freeze it.
 
+        The encoder's :meth:`~sb3_dora.encoders.ContextEncoder.setup_data` runs first (CORRO fits its generative
+        model there); an encoder that is not ``trainable`` (no context) runs no step.
+
         :param steps: gradient steps
         :param log_interval: steps between two dumps of the encoder losses (``encoder/...``)
         :param progress_bar: show a progress bar
@@ -368,19 +388,25 @@ class DORA(BaseAlgorithm):
         if not hasattr(self, "_logger"):  # called on its own, outside learn
             self._logger = configure_logger(self.verbose, self.tensorboard_log, "DORA", True)
         encoder = self.policy.context_encoder
-        encoder.setup_tasks(dataset.n_tasks)
+        if not encoder.trainable:
+            steps = 0
         encoder.train(True)
+        if steps > 0:
+            encoder.setup_data(dataset)
+        encoder.setup_tasks(dataset.n_tasks)
         sums: dict[str, th.Tensor] = {}
         n = 0
         for step in tqdm(range(1, steps + 1), desc="encoder", unit="step", disable=not progress_bar):
-            limit = step if self.authors_growing_buffer else None
-            windows, task_ids = dataset.sample_windows(self.encoder_batch_size, self._rng, limit=limit)
+            buffer_size = AUTHORS_BUFFER_START + step if self.authors_growing_buffer else None
+            windows, task_ids = dataset.sample_windows(self.encoder_batch_size, self._rng, buffer_size=buffer_size)
             loss, logs = encoder.representation_loss(
                 th.as_tensor(windows, device=self.device), th.as_tensor(task_ids, device=self.device)
             )
             self._check_finite({"loss": loss.detach(), **logs}, "encoder", step)
             self.encoder_optimizer.zero_grad(set_to_none=True)
             loss.backward()
+            if self.encoder_max_grad_norm is not None:
+                th.nn.utils.clip_grad_norm_(encoder.parameters(), self.encoder_max_grad_norm)
             self.encoder_optimizer.step()
             for key, value in logs.items():
                 sums[key] = sums.get(key, 0.0) + value

@@ -22,10 +22,11 @@ from stable_baselines3.common.utils import is_vectorized_observation
 from torch import nn
 from torch.nn import functional as F
 
-from sb3_dora.encoders.base import ContextEncoder
+from sb3_dora.encoders.base import ContextEncoder, resolve_encoder_class
 from sb3_dora.encoders.dora import DoraEncoder
 
-#: Bounds of the actor's log standard deviation (as SB3's SAC).
+#: Bounds of the actor's log standard deviation (as SB3's SAC; OfflineRL-Kit's CQL, which the DORA authors ran,
+#: uses -5 as the lower bound: ``policy_kwargs=dict(log_std_min=-5)``).
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0
 #: ``state`` of :meth:`DoraPolicy.predict`: (windows ``(n_envs, H, token_dim)``, last actions ``(n_envs, act_dim)``).
 DoraState = tuple[np.ndarray, np.ndarray]
@@ -88,10 +89,19 @@ class SquashedGaussianActor(nn.Module):
     :param act_dim: size of the action
     :param net_arch: hidden layer sizes
     :param activation_fn: activation between layers
+    :param log_std_min: lower bound of the log standard deviation
     """
 
-    def __init__(self, in_dim: int, act_dim: int, net_arch: list[int], activation_fn: type[nn.Module] = nn.ReLU):
+    def __init__(
+        self,
+        in_dim: int,
+        act_dim: int,
+        net_arch: list[int],
+        activation_fn: type[nn.Module] = nn.ReLU,
+        log_std_min: float = LOG_STD_MIN,
+    ):
         super().__init__()
+        self.log_std_min = float(log_std_min)
         self.latent = nn.Sequential(*_hidden_layers([in_dim, *net_arch], nn.Linear, activation_fn))
         last = [in_dim, *net_arch][-1]
         self.mu = nn.Linear(last, act_dim)
@@ -100,7 +110,7 @@ class SquashedGaussianActor(nn.Module):
     def distribution(self, features: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         """:return: mean and standard deviation of the pre-tanh Gaussian."""
         latent = self.latent(features)
-        return self.mu(latent), self.log_std(latent).clamp(LOG_STD_MIN, LOG_STD_MAX).exp()
+        return self.mu(latent), self.log_std(latent).clamp(self.log_std_min, LOG_STD_MAX).exp()
 
     def forward(self, features: th.Tensor, deterministic: bool = True) -> th.Tensor:
         """:return: an action in ``[-1, 1]``: ``tanh(mean)`` if deterministic, else a sample."""
@@ -137,8 +147,11 @@ class DoraPolicy(BasePolicy):
         ``dict(pi=[...], qf=[...])`` (default: three layers of 256, as OfflineRL-Kit's CQL)
     :param activation_fn: activation of the actor and the critics
     :param n_critics: number of Q-networks (the minimum is used)
-    :param context_encoder_class: a :class:`~sb3_dora.encoders.ContextEncoder` subclass
+    :param context_encoder_class: a :class:`~sb3_dora.encoders.ContextEncoder` subclass, or its name
+        (``"EscpEncoder"``, or a dotted path) as YAML configs write it
     :param context_encoder_kwargs: its keyword arguments besides the spaces, ``history_len`` and ``latent_dim``
+    :param log_std_min: lower bound of the actor's log standard deviation (default -20 as SB3's SAC;
+        OfflineRL-Kit, which the DORA authors ran: -5)
     """
 
     def __init__(
@@ -150,15 +163,12 @@ class DoraPolicy(BasePolicy):
         net_arch: list[int] | dict[str, list[int]] | None = None,
         activation_fn: type[nn.Module] = nn.ReLU,
         n_critics: int = 2,
-        context_encoder_class: type[ContextEncoder] = DoraEncoder,
+        context_encoder_class: type[ContextEncoder] | str = DoraEncoder,
         context_encoder_kwargs: dict[str, Any] | None = None,
+        log_std_min: float = LOG_STD_MIN,
     ) -> None:
         super().__init__(observation_space, action_space, squash_output=True)
-        if not (isinstance(context_encoder_class, type) and issubclass(context_encoder_class, ContextEncoder)):
-            raise TypeError(
-                f"context_encoder_class must be a subclass of sb3_dora.encoders.ContextEncoder, got "
-                f"{context_encoder_class!r}: subclass ContextEncoder and implement forward and representation_loss."
-            )
+        context_encoder_class = resolve_encoder_class(context_encoder_class)
         if net_arch is None:
             net_arch = [256, 256, 256]
         pi_arch, qf_arch = (net_arch["pi"], net_arch["qf"]) if isinstance(net_arch, dict) else (net_arch, net_arch)
@@ -169,6 +179,7 @@ class DoraPolicy(BasePolicy):
         self.n_critics = int(n_critics)
         self.context_encoder_class = context_encoder_class
         self.context_encoder_kwargs = dict(context_encoder_kwargs or {})
+        self.log_std_min = float(log_std_min)
         self.obs_dim = int(np.prod(observation_space.shape))
         self.act_dim = get_action_dim(action_space)
 
@@ -179,7 +190,7 @@ class DoraPolicy(BasePolicy):
             latent_dim=latent_dim,
             **self.context_encoder_kwargs,
         )
-        self.actor = SquashedGaussianActor(self.obs_dim + latent_dim, self.act_dim, pi_arch, activation_fn)
+        self.actor = SquashedGaussianActor(self.obs_dim + latent_dim, self.act_dim, pi_arch, activation_fn, log_std_min)
         critic_in = self.obs_dim + latent_dim + self.act_dim
         self.critic = EnsembleCritic(critic_in, qf_arch, n_critics, activation_fn)
         self.critic_target = EnsembleCritic(critic_in, qf_arch, n_critics, activation_fn)
@@ -197,6 +208,7 @@ class DoraPolicy(BasePolicy):
             n_critics=self.n_critics,
             context_encoder_class=self.context_encoder_class,
             context_encoder_kwargs=self.context_encoder_kwargs,
+            log_std_min=self.log_std_min,
         )
 
     def set_training_mode(self, mode: bool) -> None:

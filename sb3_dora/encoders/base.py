@@ -3,11 +3,15 @@
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
 import torch as th
 from gymnasium import spaces
 from torch import nn
+
+if TYPE_CHECKING:
+    from sb3_dora.data.dataset import MultiTaskDataset
 
 
 class ContextEncoder(nn.Module, ABC):
@@ -17,8 +21,9 @@ class ContextEncoder(nn.Module, ABC):
     ``concat(s_j, a_{j-1})`` for ``j = t-H+1 .. t`` (zero tokens before an episode's start, a zero action before
     its first state): see :class:`sb3_dora.data.MultiTaskDataset`. ``z`` is what the contextual policy sees.
 
-    A subclass implements :meth:`forward` and :meth:`representation_loss`; DORA calls :meth:`setup_tasks` once
-    before training, then minimises ``representation_loss`` with Adam, then freezes the encoder.
+    A subclass implements :meth:`forward` and :meth:`representation_loss`; DORA calls :meth:`setup_data` and
+    :meth:`setup_tasks` once before training, then minimises ``representation_loss`` with Adam, then freezes the
+    encoder. An encoder with ``trainable = False`` (no parameters, no loss) skips the encoder stage.
 
     :param observation_space: the env's observation space (a Box)
     :param action_space: the env's action space (a Box)
@@ -38,6 +43,16 @@ class ContextEncoder(nn.Module, ABC):
         self.history_len = int(history_len)
         self.latent_dim = int(latent_dim)
         self.n_tasks = 0
+
+    #: False for an encoder that is not trained (the encoder stage then runs no step).
+    trainable: ClassVar[bool] = True
+
+    def setup_data(self, dataset: MultiTaskDataset) -> None:
+        """Prepare anything the loss needs from the whole offline dataset (called once, before :meth:`setup_tasks`
+        and the encoder's first step; a no-op by default). CORRO fits its generative model of ``s'`` here.
+
+        :param dataset: the training data
+        """
 
     def setup_tasks(self, n_tasks: int) -> None:
         """Prepare per-task training state (called once before the encoder is trained).
@@ -70,3 +85,58 @@ class ContextEncoder(nn.Module, ABC):
         :param task_ids: the task of each window, integers in ``[0, n_tasks)``, shape ``(batch,)``
         :return: the scalar loss to minimise and named detached scalars to log (``{"distortion_loss": ...}``)
         """
+
+
+def window_transitions(windows: th.Tensor, obs_dim: int) -> tuple[th.Tensor, th.Tensor]:
+    """The transitions ``(s_{j-1}, a_{j-1}, s_j)`` held by consecutive tokens of H-windows.
+
+    Token ``j`` is ``concat(s_j, a_{j-1})``, so tokens ``j-1`` and ``j`` give one transition; an H-window holds
+    ``H - 1`` of them (``s_{t-H}`` is not in the window). A transition is real when its first token is (left
+    padding is all zeros, and once a token is real the rest of the window is).
+
+    :param windows: shape ``(batch, H, obs_dim + act_dim)``
+    :param obs_dim: size of the observation
+    :return: transitions of shape ``(batch, H - 1, 2 * obs_dim + act_dim)`` and their mask ``(batch, H - 1)``
+    """
+    previous, current = windows[:, :-1], windows[:, 1:]
+    transitions = th.cat([previous[..., :obs_dim], current[..., obs_dim:], current[..., :obs_dim]], dim=-1)
+    return transitions, previous.abs().amax(-1) > 0
+
+
+def masked_mean(values: th.Tensor, mask: th.Tensor) -> th.Tensor:
+    """The mean of ``values`` over dim 1 where ``mask`` is true; zero where no entry is.
+
+    :param values: shape ``(batch, n, d)``
+    :param mask: shape ``(batch, n)``
+    :return: shape ``(batch, d)``
+    """
+    weights = mask.to(values.dtype).unsqueeze(-1)
+    return (values * weights).sum(1) / weights.sum(1).clamp(min=1.0)
+
+
+def resolve_encoder_class(spec: str | type[ContextEncoder]) -> type[ContextEncoder]:
+    """A context encoder class from itself or its name, as configs write it.
+
+    :param spec: a class, a name exported by :mod:`sb3_dora.encoders` (``"EscpEncoder"``), or a dotted path
+        (``"my_package.encoders.MyEncoder"``)
+    :return: the class
+    :raises TypeError: if it is not a :class:`ContextEncoder` subclass; ValueError if the name cannot be found
+    """
+    if isinstance(spec, str):
+        import importlib
+
+        module_name, _, class_name = spec.rpartition(".")
+        try:
+            module = importlib.import_module(module_name or "sb3_dora.encoders")
+            spec = getattr(module, class_name)
+        except (ImportError, AttributeError) as error:
+            raise ValueError(
+                f"Unknown context encoder {spec!r}: give a class of sb3_dora.encoders (e.g. 'EscpEncoder') or a "
+                "dotted path 'package.module.Class' that can be imported."
+            ) from error
+    if not (isinstance(spec, type) and issubclass(spec, ContextEncoder)):
+        raise TypeError(
+            f"context_encoder_class must be a subclass of sb3_dora.encoders.ContextEncoder, got {spec!r}: subclass "
+            "ContextEncoder and implement forward and representation_loss."
+        )
+    return spec

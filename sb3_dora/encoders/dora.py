@@ -1,8 +1,7 @@
 """DORA's context encoder: a GRU over the window, trained with the distortion loss (Eq. 4) and the debias loss (Eq. 5).
 
-Architecture (paper appendix "Configurations"): a linear layer of 128 units (ReLU; the paper names no
-activation), a GRU of 64 units started from zero for each window, a linear output layer and a tanh. The GRU's
-output after token ``t`` gives the representation of the prefix ``tau_{1:t}``; the window's ``z`` is the last one.
+The network is :class:`~sb3_dora.encoders.gru.GruWindowEncoder` (paper appendix "Configurations": a linear layer
+of 128 units, ReLU by default as the paper names no activation, a GRU of 64 units, a linear output and a tanh).
 
 The distribution ``p_phi(z | tau)`` is a Gaussian ``N(mu_phi(tau), latent_std^2 I)`` with a fixed standard
 deviation: ``forward`` returns its mean, the policy sees the mean, and the KL of the debias loss is the exact KL
@@ -19,13 +18,21 @@ Where this implementation chooses what the paper leaves open (each value recorde
   all-padding prefix carries no behaviour-policy information to remove. By default both sides of the KL receive
   gradients (``detach_prefix=False``), as Eq. 5 is written.
 
-The authors' code departs from the paper (SPEC 8); each departure is an option, off by default:
+The authors' code (``loss/encoder_loss.py``, ``trainer/encoder_trainer.py``) departs from the paper (SPEC 8);
+each departure is an option, off by default:
 
-- ``authors_distortion=True``: the distortion loss over per-task *batch means* instead of per window, with the
-  Euclidean (not squared) distance and kernel radius ``authors_radius`` (200), the moving average with
-  ``tau = 0.995`` (``ema_lambda = 0.005``).
-- ``authors_debias=True``: the debias term as run by the authors: the mean squared norm of ``z`` at window
-  positions ``2..H-1`` (a KL to a fixed zero-mean prior), ignored once below ``0.004``.
+- ``authors_distortion=True``: their "gauss InfoNCE" over task means. The moving average uses their rate
+  (``tau = 0.995``, i.e. ``ema_lambda = 0.005``, whatever ``ema_lambda`` says) and is updated first. The queries
+  are the batch's per-task means (with gradient) followed by the stored means of seen tasks absent from the
+  batch; the keys are the stored means of the same tasks (detached). Each key ``i`` is scored against every
+  query ``j`` by ``-d_ij / authors_radius`` with ``d_ij = sqrt(||q_j - k_i||^2 + 1e-6)``, and the logits of row
+  ``i`` are ``[d_ii, d_i1, ..., d_in]``: the positive appears twice (first and at its own column). The loss is
+  the cross-entropy with target 0, averaged over the rows (absent tasks' rows included).
+- ``authors_debias=True``: their debias term, a KL to a fixed zero-mean prior: the mean over the batch, the
+  window positions ``2..H-1`` (0-based: from the third prefix to the last, the ``z`` the policy sees) and the
+  latent dimensions of ``z^2``, ignored (no gradient) when below ``0.004``.
+- ``token_activation="leaky_relu"``: their LeakyReLU after the token layer. Their encoder gradient-norm clipping
+  at 1.0 is ``DORA(encoder_max_grad_norm=1.0)``, their growing buffer ``DORA(authors_growing_buffer=True)``.
 """
 
 from __future__ import annotations
@@ -33,15 +40,16 @@ from __future__ import annotations
 import torch as th
 import torch.nn.functional as F
 from gymnasium import spaces
-from torch import nn
 
-from sb3_dora.encoders.base import ContextEncoder
+from sb3_dora.encoders.gru import GruWindowEncoder
 
 #: The authors' code ignores its debias term below this value.
 AUTHORS_DEBIAS_FLOOR = 0.004
+#: The authors' moving-average rate of the task means (their ``tau = 0.995``).
+AUTHORS_EMA_LAMBDA = 0.005
 
 
-class DoraEncoder(ContextEncoder):
+class DoraEncoder(GruWindowEncoder):
     """DORA's debiased context encoder.
 
     :param observation_space: the env's observation space
@@ -54,6 +62,7 @@ class DoraEncoder(ContextEncoder):
     :param latent_std: the fixed standard deviation of ``p_phi(z | tau)``, which scales the KL
     :param token_hidden: units of the token layer (paper: 128)
     :param gru_hidden: units of the GRU (paper: 64)
+    :param token_activation: ``"relu"`` (default) or ``"leaky_relu"`` (the authors' code)
     :param detach_prefix: stop the debias gradient through the shorter prefix ``p_phi(. | tau_{1:t-1})``
     :param authors_distortion: use the authors' code's distortion loss (see the module docstring)
     :param authors_debias: use the authors' code's debias term (see the module docstring)
@@ -72,12 +81,15 @@ class DoraEncoder(ContextEncoder):
         latent_std: float = 0.5,
         token_hidden: int = 128,
         gru_hidden: int = 64,
+        token_activation: str = "relu",
         detach_prefix: bool = False,
         authors_distortion: bool = False,
         authors_debias: bool = False,
         authors_radius: float = 200.0,
     ) -> None:
-        super().__init__(observation_space, action_space, history_len, latent_dim)
+        super().__init__(
+            observation_space, action_space, history_len, latent_dim, token_hidden, gru_hidden, token_activation
+        )
         for name, value in (("alpha", alpha), ("latent_std", latent_std), ("authors_radius", authors_radius)):
             if not value > 0:
                 raise ValueError(f"{name} must be positive, got {value!r}.")
@@ -93,41 +105,6 @@ class DoraEncoder(ContextEncoder):
         self.authors_distortion = bool(authors_distortion)
         self.authors_debias = bool(authors_debias)
         self.authors_radius = float(authors_radius)
-        self.token_layer = nn.Sequential(nn.Linear(self.token_dim, token_hidden), nn.ReLU())
-        self.gru = nn.GRU(token_hidden, gru_hidden, batch_first=True)
-        self.head = nn.Linear(gru_hidden, latent_dim)
-        # Training-only state: not saved with the model (a loaded encoder is used frozen).
-        self.register_buffer("task_means", th.zeros(0, latent_dim), persistent=False)
-        self.register_buffer("task_seen", th.zeros(0, dtype=th.bool), persistent=False)
-
-    def setup_tasks(self, n_tasks: int) -> None:
-        super().setup_tasks(n_tasks)
-        device = self.head.weight.device
-        self.task_means = th.zeros(n_tasks, self.latent_dim, device=device)
-        self.task_seen = th.zeros(n_tasks, dtype=th.bool, device=device)
-
-    def prefix_means(self, windows: th.Tensor) -> th.Tensor:
-        """Means of ``p_phi(. | tau_{1:t})`` for every prefix of the windows.
-
-        :param windows: shape ``(batch, H, token_dim)``
-        :return: shape ``(batch, H, latent_dim)``; entry ``t`` encodes the first ``t + 1`` tokens
-        """
-        hidden, _ = self.gru(self.token_layer(windows))
-        return th.tanh(self.head(hidden))
-
-    def forward(self, windows: th.Tensor) -> th.Tensor:
-        self.check_windows(windows)
-        return self.prefix_means(windows)[:, -1]
-
-    def _update_task_means(self, z: th.Tensor, task_ids: th.Tensor) -> None:
-        with th.no_grad():
-            sums = th.zeros_like(self.task_means).index_add_(0, task_ids, z.detach())
-            counts = th.bincount(task_ids, minlength=self.n_tasks).to(z.dtype)
-            present = counts > 0
-            batch_means = sums[present] / counts[present, None]
-            rate = th.where(self.task_seen[present], self.ema_lambda, 1.0)[:, None]  # first sight: take the mean
-            self.task_means[present] = rate * batch_means + (1 - rate) * self.task_means[present]
-            self.task_seen |= present
 
     def distortion_loss(self, z: th.Tensor, task_ids: th.Tensor) -> th.Tensor:
         """Eq. 4: ``-log S(z_i, zbar_i) / sum_j S(z_i, zbar_j)``, averaged over the windows.
@@ -136,18 +113,23 @@ class DoraEncoder(ContextEncoder):
         :param task_ids: their tasks, ``(batch,)``
         :return: the scalar loss (the task means are updated first, from this batch)
         """
-        self._update_task_means(z, task_ids)
-        unseen = ~self.task_seen
         if self.authors_distortion:
-            # Per-task batch means against the task means, Euclidean distance, radius authors_radius.
-            present = th.unique(task_ids)
-            sums = th.zeros(self.n_tasks, self.latent_dim, device=z.device, dtype=z.dtype).index_add(0, task_ids, z)
-            counts = th.bincount(task_ids, minlength=self.n_tasks).to(z.dtype)
-            means = sums[present] / counts[present, None]
-            logits = -th.cdist(means, self.task_means) / self.authors_radius
-            return F.cross_entropy(logits.masked_fill(unseen, -th.inf), present)
+            return self._authors_distortion_loss(z, task_ids)
+        self.update_task_means(z, task_ids, self.ema_lambda)
         logits = -th.cdist(z, self.task_means).square() / self.alpha
-        return F.cross_entropy(logits.masked_fill(unseen, -th.inf), task_ids)
+        return F.cross_entropy(logits.masked_fill(~self.task_seen, -th.inf), task_ids)
+
+    def _authors_distortion_loss(self, z: th.Tensor, task_ids: th.Tensor) -> th.Tensor:
+        """The authors' InfoNCE over task means (module docstring)."""
+        self.update_task_means(z, task_ids, AUTHORS_EMA_LAMBDA)
+        present, batch_means = self.batch_task_means(z, task_ids)
+        absent = th.nonzero(self.task_seen & ~th.isin(th.arange(self.n_tasks, device=z.device), present)).squeeze(-1)
+        queries = th.cat([batch_means, self.task_means[absent]])
+        keys = self.task_means[th.cat([present, absent])]
+        distance = ((queries.unsqueeze(0) - keys.unsqueeze(1)).square().sum(-1) + 1e-6).sqrt()  # [key i, query j]
+        logits = th.cat([distance.diagonal().unsqueeze(1), distance], dim=1)
+        target = th.zeros(len(keys), dtype=th.long, device=z.device)
+        return F.cross_entropy(-logits / self.authors_radius, target)
 
     def debias_loss(self, windows: th.Tensor, prefixes: th.Tensor) -> th.Tensor:
         """Eq. 5: ``sum_{t=2..H} KL[p(. | tau_{1:t}) || p(. | tau_{1:t-1})]``, averaged over the windows.
@@ -157,8 +139,8 @@ class DoraEncoder(ContextEncoder):
         :return: the scalar loss
         """
         if self.authors_debias:
-            loss = prefixes[:, 1:-1].square().sum(-1).mean()
-            return loss * (loss.detach() >= AUTHORS_DEBIAS_FLOOR)
+            loss = prefixes[:, 2:].square().mean()
+            return th.where(loss.detach() >= AUTHORS_DEBIAS_FLOOR, loss, loss.detach())
         longer, shorter = prefixes[:, 1:], prefixes[:, :-1]
         if self.detach_prefix:
             shorter = shorter.detach()

@@ -23,7 +23,13 @@ import gymnasium as gym
 
 from nonstationary_envs.dynamics import PARAMETER_KINDS, BodyMass, DofDamping, DynamicsParameter, Gravity
 from nonstationary_envs.tasks import LOG_SCALE_LIMIT, N_TASKS, SPLITS, Task, check_split, make_task, split_tasks
-from nonstationary_envs.wrapper import DEFAULT_CHANGE_EVERY, NonStationaryDynamics, make_nonstationary_env
+from nonstationary_envs.wrapper import (
+    DEFAULT_CHANGE_EVERY,
+    NonStationaryDynamics,
+    ObserveTask,
+    make_nonstationary_env,
+    task_observation_space,
+)
 
 __version__ = "0.1.0"
 
@@ -117,6 +123,7 @@ __all__ = [
     "DynamicsParameter",
     "Gravity",
     "NonStationaryDynamics",
+    "ObserveTask",
     "Task",
     "check_split",
     "make_nonstationary_env",
@@ -124,5 +131,6 @@ __all__ = [
     "parameter_name",
     "register_family",
     "split_tasks",
+    "task_observation_space",
     "task_set",
 ]

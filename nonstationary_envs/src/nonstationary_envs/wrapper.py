@@ -8,7 +8,7 @@ import gymnasium as gym
 import numpy as np
 
 from nonstationary_envs.dynamics import make_parameter
-from nonstationary_envs.tasks import Task, check_split, check_task_index, make_task, split_tasks
+from nonstationary_envs.tasks import LOG_SCALE_LIMIT, Task, check_split, check_task_index, make_task, split_tasks
 
 #: ``change_every`` used by ``split="nonstationary"`` when none is given (paper: a change every 50 steps).
 DEFAULT_CHANGE_EVERY = 50
@@ -136,6 +136,43 @@ class NonStationaryDynamics(gym.Wrapper):
         return obs, reward, terminated, truncated, info
 
 
+def task_observation_space(space: gym.spaces.Box) -> gym.spaces.Box:
+    """The observation space of ``observe_task=True``: the base space with the task's ``u`` appended.
+
+    :param space: the base env's observation space (a flat Box)
+    :return: the Box with one more entry, bounded by ``[-LOG_SCALE_LIMIT, LOG_SCALE_LIMIT]``
+    """
+    low = np.append(space.low, -LOG_SCALE_LIMIT).astype(space.dtype)
+    high = np.append(space.high, LOG_SCALE_LIMIT).astype(space.dtype)
+    return gym.spaces.Box(low=low, high=high, dtype=space.dtype)
+
+
+class ObserveTask(gym.Wrapper):
+    """Append the current task's log-parameter ``u`` to every observation (an oracle's input, never the agent's).
+
+    ``u`` is that of the task that produced the observation: after a change, the first observation of the new
+    dynamics carries the new ``u``. Used by the ``oracle`` reference row (``gymnasium.make(id, observe_task=True)``);
+    the other methods never see it.
+
+    :param env: a :class:`NonStationaryDynamics` env
+    """
+
+    def __init__(self, env: NonStationaryDynamics) -> None:
+        super().__init__(env)
+        self.observation_space = task_observation_space(env.observation_space)
+
+    def _with_task(self, obs: np.ndarray, info: dict[str, Any]) -> np.ndarray:
+        return np.append(obs, info["task"]["log_scale"]).astype(self.observation_space.dtype)
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
+        obs, info = self.env.reset(seed=seed, options=options)
+        return self._with_task(obs, info), info
+
+    def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        return self._with_task(obs, info), reward, terminated, truncated, info
+
+
 def make_nonstationary_env(
     base_env_id: str,
     parameter: str,
@@ -144,8 +181,9 @@ def make_nonstationary_env(
     task: int | None = None,
     change_every: int | None = None,
     render_mode: str | None = None,
+    observe_task: bool = False,
     **base_kwargs: Any,
-) -> NonStationaryDynamics:
+) -> NonStationaryDynamics | ObserveTask:
     """Entry point of every registered family: the bare base env inside :class:`NonStationaryDynamics`.
 
     The base env is built without its own wrappers (time limit, checkers): ``gymnasium.make`` adds them around
@@ -158,8 +196,10 @@ def make_nonstationary_env(
     :param task: a fixed task index, or None to draw tasks
     :param change_every: steps between task changes, or None
     :param render_mode: passed to the base env
+    :param observe_task: append the task's ``u`` to the observations (:class:`ObserveTask`; the oracle's input)
     :param base_kwargs: other keyword arguments of the base env (``ctrl_cost_weight=...``)
     :return: the wrapped env
     """
     base = gym.make(base_env_id, render_mode=render_mode, **base_kwargs).unwrapped
-    return NonStationaryDynamics(base, parameter, parameter_kwargs, split=split, task=task, change_every=change_every)
+    env = NonStationaryDynamics(base, parameter, parameter_kwargs, split=split, task=task, change_every=change_every)
+    return ObserveTask(env) if observe_task else env
