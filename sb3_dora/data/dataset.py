@@ -17,7 +17,6 @@ import gymnasium as gym
 import numpy as np
 
 import nonstationary_envs
-
 from sb3_dora.data.storage import DatasetError, TaskDataset, load_task_dataset
 
 
