@@ -222,3 +222,53 @@ def test_authors_variants_train(random_collected: Path) -> None:
     assert "task_mean_z" in model._labels
     reference = DORA(dataset=random_collected, **{**TINY_DORA, "encoder_steps": 20}).learn(10)
     assert not np.allclose(model.predict(np.zeros(9))[0], reference.predict(np.zeros(9))[0])
+
+
+ENCODERS = {
+    "EscpEncoder": dict(latent_dim=2),
+    "FocalEncoder": dict(latent_dim=6, context_encoder_kwargs=dict(net_arch=[16])),
+    "CorroEncoder": dict(latent_dim=6, context_encoder_kwargs=dict(net_arch=[16], cvae_epochs=1)),
+}
+
+
+@pytest.mark.parametrize("name", sorted(ENCODERS))
+def test_baseline_encoders_train_save_load_and_predict(name: str, random_collected: Path, tmp_path: Path) -> None:
+    spec = dict(ENCODERS[name])
+    latent_dim = spec.pop("latent_dim")
+    kwargs = {**TINY_DORA, "encoder_steps": 30, "latent_dim": latent_dim}
+    kwargs["policy_kwargs"] = dict(net_arch=[16], context_encoder_class=name, **spec)
+    model = DORA(dataset=random_collected, **kwargs).learn(10)
+    encoder = model.policy.context_encoder
+    assert type(encoder).__name__ == name and not any(p.requires_grad for p in encoder.parameters())
+    model.save(tmp_path / "m.zip")
+    loaded = DORA.load(tmp_path / "m.zip", device="cpu")
+    obs = np.random.default_rng(0).normal(size=(20, 9))
+    state_a = state_b = None
+    for step in range(5):
+        start = np.full(20, step == 0)
+        a, state_a = model.predict(obs + step, state_a, start)
+        b, state_b = loaded.predict(obs + step, state_b, start)
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+
+
+def test_encoder_gradient_clipping(random_collected: Path) -> None:
+    moved = {}
+    for clip in (None, 1e-12):
+        model = DORA(dataset=random_collected, **{**TINY_DORA, "encoder_steps": 0}, encoder_max_grad_norm=clip)
+        before = [p.detach().clone() for p in model.policy.context_encoder.parameters()]
+        model.train_encoder(1)
+        after = list(model.policy.context_encoder.parameters())
+        moved[clip] = max(float((a - b).abs().max()) for a, b in zip(after, before, strict=True))
+    # Adam's first step moves each weight by about lr whatever the gradient's scale, unless the clipped
+    # gradient is far below Adam's epsilon (1e-8).
+    assert moved[None] == pytest.approx(TINY_DORA["encoder_lr"], rel=0.01) and moved[1e-12] < moved[None] / 100
+
+
+def test_actor_log_std_lower_bound(random_collected: Path) -> None:
+    model = DORA(dataset=random_collected, **{**TINY_DORA, "policy_kwargs": dict(net_arch=[8], log_std_min=-5.0)})
+    actor = model.policy.actor
+    with th.no_grad():
+        actor.log_std.bias.fill_(-100.0)
+        actor.log_std.weight.zero_()
+        _, std = actor.distribution(th.zeros(3, 11))
+    th.testing.assert_close(std, th.full((3, 1), float(np.exp(-5.0))))

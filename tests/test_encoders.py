@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -66,6 +68,48 @@ def test_distortion_loss_and_task_means() -> None:
     th.testing.assert_close(loss, th.nn.functional.cross_entropy(logits, task_ids))
     encoder.distortion_loss(th.tensor([[0.6, 0.0]]), th.tensor([0]))
     th.testing.assert_close(encoder.task_means[0], th.tensor([0.25 * 0.6 + 0.75 * 0.2, 0.0]))
+
+
+def test_authors_debias_is_the_mean_square_of_the_later_prefixes() -> None:
+    encoder = _encoder(authors_debias=True)
+    prefixes = th.randn(3, 4, 2) * 0.5
+    # Positions 2 and 3 (0-based) of a 4-token window, every window and latent dimension: 3 * 2 * 2 values.
+    values = [float(prefixes[b, t, d]) ** 2 for b in range(3) for t in (2, 3) for d in range(2)]
+    th.testing.assert_close(encoder.debias_loss(th.ones(3, 4, 5), prefixes), th.tensor(sum(values) / 12))
+    tiny = th.full((1, 4, 2), 0.01, requires_grad=True)  # below the 0.004 floor: kept as a value, no gradient
+    loss = encoder.debias_loss(th.ones(1, 4, 5), tiny)
+    th.testing.assert_close(loss, th.tensor(1e-4))
+    loss.backward()
+    assert float(tiny.grad.abs().max()) == 0.0
+
+
+def test_authors_distortion_by_hand() -> None:
+    encoder = _encoder(authors_distortion=True, authors_radius=2.0, ema_lambda=0.5)
+
+    def row_loss(distances: list[float], positive: float) -> float:
+        logits = [-positive / 2.0] + [-d / 2.0 for d in distances]
+        return -logits[0] + math.log(sum(math.exp(x) for x in logits))
+
+    z = th.tensor([[0.1, 0.0], [0.3, 0.0], [-0.5, 0.2]])
+    loss = encoder.distortion_loss(z, th.tensor([0, 0, 1]))
+    # First sight: stored means = batch means (0.2, 0) and (-0.5, 0.2); task 2 unseen takes no part.
+    near, far = math.sqrt(1e-6), math.sqrt(0.7**2 + 0.2**2 + 1e-6)
+    th.testing.assert_close(loss, th.tensor((row_loss([near, far], near) + row_loss([far, near], near)) / 2))
+    # Task 0 alone: its mean moves at the authors' rate 0.005 (not ema_lambda); task 1's stored mean is an extra
+    # query and an extra row.
+    loss = encoder.distortion_loss(th.tensor([[0.6, 0.0]]), th.tensor([0]))
+    m0 = 0.995 * 0.2 + 0.005 * 0.6
+    th.testing.assert_close(encoder.task_means[0], th.tensor([m0, 0.0]))
+    d00 = math.sqrt((0.6 - m0) ** 2 + 1e-6)
+    d01 = math.sqrt((-0.5 - m0) ** 2 + 0.2**2 + 1e-6)  # key 0 (stored task 0) against query 1 (stored task 1)
+    d10 = math.sqrt(1.1**2 + 0.2**2 + 1e-6)  # key 1 against query 0 (the batch mean 0.6)
+    expected = (row_loss([d00, d01], d00) + row_loss([d10, near], near)) / 2
+    th.testing.assert_close(loss, th.tensor(expected))
+
+
+def test_leaky_relu_token_layer() -> None:
+    assert isinstance(_encoder(token_activation="leaky_relu").token_layer[1], th.nn.LeakyReLU)
+    assert isinstance(_encoder().token_layer[1], th.nn.ReLU)
 
 
 def test_total_loss_trains_and_authors_variants_differ() -> None:
