@@ -3,7 +3,8 @@
 Runs on synthetic offline data with the Cheetah dimensions (obs 17, action 6, 10 tasks), for the paper's network
 sizes and for a small CPU preset, on the chosen device. The FLOPs of one CQL update (forward and backward of
 every network) are counted by ``torch.utils.flop_counter``; the peak is a large float32 matmul timed in the
-same run.
+same run. A second table gives the encoder updates per second of every method of ``zoo_configs/dora.yml``'s
+registry that has an encoder (batch 256, H = 8; CORRO's CVAE fitted for one epoch first, not timed).
 
     python benchmarks/dora_updates.py [--device cpu] [--seconds 10]
 """
@@ -21,6 +22,7 @@ from torch.utils.flop_counter import FlopCounterMode
 from sb3_dora import DORA
 from sb3_dora.data import MultiTaskDataset
 from sb3_dora.data.storage import TaskDataset, build_meta
+from sb3_dora.pipeline import load_methods, merge
 
 PRESETS = {
     "paper": dict(batch_size=256, encoder_batch_size=256, cql_n_actions=10, policy_kwargs=dict(net_arch=[256] * 3)),
@@ -66,6 +68,34 @@ def matmul_peak(device: th.device, seconds: float, sync) -> float:
     return rate(lambda: a @ b, seconds, sync) * 2 * 2048**3 / 1e9
 
 
+def encoder_step(model: DORA, data: MultiTaskDataset, device: th.device) -> None:
+    """One encoder update, as ``DORA.train_encoder`` runs it."""
+    windows, task_ids = data.sample_windows(model.encoder_batch_size, model._rng)
+    loss, _ = model.policy.context_encoder.representation_loss(
+        th.as_tensor(windows, device=device), th.as_tensor(task_ids, device=device)
+    )
+    model.encoder_optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    model.encoder_optimizer.step()
+
+
+def method_encoder_rates(data: MultiTaskDataset, device: th.device, seconds: float, sync) -> None:
+    """Print the encoder updates per second of each registry method with an encoder."""
+    print(f"\n{'method':<14} {'latent_dim':>10} {'encoder upd/s':>13}")
+    for name, entries in load_methods().items():
+        kwargs = merge(dict(encoder_steps=0, encoder_batch_size=256, policy_kwargs=dict(net_arch=[64])), entries)
+        if kwargs["policy_kwargs"].get("context_encoder_class") == "CorroEncoder":
+            kwargs = merge(kwargs, dict(policy_kwargs=dict(context_encoder_kwargs=dict(cvae_epochs=1))))
+        model = DORA(dataset=data, device=device, seed=0, **kwargs)
+        encoder = model.policy.context_encoder
+        if not encoder.trainable:
+            continue
+        encoder.setup_data(data)
+        encoder.setup_tasks(data.n_tasks)
+        encoder_rate = rate(lambda model=model: encoder_step(model, data, device), seconds, sync)
+        print(f"{name:<14} {model.latent_dim:>10} {encoder_rate:>13.0f}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--device", default="cpu")
@@ -82,19 +112,8 @@ def main() -> None:
     )
     for name, preset in PRESETS.items():
         model = DORA(dataset=data, encoder_steps=0, device=device, seed=0, **preset)
-        encoder = model.policy.context_encoder
-        encoder.setup_tasks(data.n_tasks)
-
-        def encoder_step(model=model, encoder=encoder) -> None:
-            windows, task_ids = data.sample_windows(model.encoder_batch_size, model._rng)
-            loss, _ = encoder.representation_loss(
-                th.as_tensor(windows, device=device), th.as_tensor(task_ids, device=device)
-            )
-            model.encoder_optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            model.encoder_optimizer.step()
-
-        encoder_rate = rate(encoder_step, args.seconds, sync)
+        model.policy.context_encoder.setup_tasks(data.n_tasks)
+        encoder_rate = rate(lambda model=model: encoder_step(model, data, device), args.seconds, sync)
         model.train_encoder(0)
         labels = model._label_transitions()
         counter = FlopCounterMode(display=False)
@@ -107,6 +126,7 @@ def main() -> None:
             f"{name:<7} {encoder_rate:>13.0f} {cql_rate:>10.1f} {flops / 1e9:>14.3f} {achieved:>12.1f} "
             f"{achieved / peak:>8.0%}"
         )
+    method_encoder_rates(data, device, args.seconds, sync)
 
 
 if __name__ == "__main__":

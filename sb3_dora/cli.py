@@ -62,6 +62,13 @@ def _cmd_inspect(args: argparse.Namespace) -> int:
     return 0
 
 
+def _name_list(text: str) -> list[str]:
+    names = [part.strip() for part in text.split(",") if part.strip()]
+    if not names:
+        raise argparse.ArgumentTypeError(f"expected comma-separated method names such as dora,escp; got {text!r}")
+    return names
+
+
 def _run_settings(args: argparse.Namespace) -> tuple[Path, dict]:
     """The run folder's settings: the saved ones, or new ones from --preset / --env (``run`` always resolves)."""
     from sb3_dora import pipeline
@@ -71,8 +78,16 @@ def _run_settings(args: argparse.Namespace) -> tuple[Path, dict]:
         settings = pipeline.read_settings(out)  # a stage of an existing run (raises if DIR is not one)
         if args.seeds is not None:
             settings["seeds"] = args.seeds
+        if args.methods is not None:
+            missing = [m for m in args.methods if m not in settings["methods"]]
+            if missing:
+                raise ValueError(
+                    f"{out} has not run {', '.join(missing)} (it has {', '.join(settings['methods'])}): add them "
+                    f"with `sb3-dora run --out {out} --preset {settings['preset']} --methods {','.join(args.methods)}`."
+                )
+            settings["methods"] = {m: settings["methods"][m] for m in args.methods}
         return out, settings
-    settings = pipeline.resolve_settings(args.env, args.preset or "quickstart", args.seeds, args.config)
+    settings = pipeline.resolve_settings(args.env, args.preset or "quickstart", args.seeds, args.config, args.methods)
     return pipeline.prepare_run(out, settings), settings
 
 
@@ -83,12 +98,14 @@ def _cmd_run(args: argparse.Namespace) -> int:
     progress = not args.no_progress
     if args.command == "run":
         pipeline.collect_stage(out, settings, n_jobs=args.n_jobs, progress_bar=progress)
+    runs = [(method, seed) for method in settings["methods"] for seed in settings["seeds"]]
     if args.command in ("run", "train"):
-        for seed in settings["seeds"]:
-            print(f"model: {pipeline.train_stage(out, settings, seed, progress_bar=progress).resolve()}")
+        for method, seed in runs:
+            path = pipeline.train_stage(out, settings, method, seed, progress_bar=progress)
+            print(f"model: {path.resolve()}")
     if args.command in ("run", "evaluate"):
-        for seed in settings["seeds"]:
-            episodes, _ = pipeline.evaluate_stage(out, settings, seed, progress_bar=progress)
+        for method, seed in runs:
+            episodes, _ = pipeline.evaluate_stage(out, settings, method, seed, progress_bar=progress)
             print(f"evaluation: {episodes.resolve()}")
     if args.command in ("run", "report"):
         report = pipeline.report_stage(out, settings)
@@ -133,6 +150,12 @@ def build_parser() -> argparse.ArgumentParser:
             "--preset", default=None, help="a preset of zoo_configs/dora.yml: quickstart (default), cpu, paper"
         )
         stage.add_argument("--seeds", type=_int_list, default=None, help="training seeds, e.g. 0,1,2")
+        stage.add_argument(
+            "--methods",
+            type=_name_list,
+            default=None,
+            help="methods of the config's registry, e.g. dora,escp,focal,corro,cql,oracle (default: the preset's)",
+        )
         stage.add_argument("--config", default=None, help="a DORA config (default: zoo_configs/dora.yml)")
         stage.add_argument("--no-progress", action="store_true", help="no progress bars")
         if name == "run":

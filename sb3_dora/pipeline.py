@@ -2,23 +2,25 @@
 
 A run lives in one folder::
 
-    DIR/run.json                   the resolved settings (a second run with other settings is refused)
-    DIR/data/task_XX/              the offline datasets (``sb3-dora collect``)
-    DIR/models/seed_S.zip          one trained DORA per seed (SB3 zip: ``DORA.load``)
-    DIR/logs/seed_S/               training losses: progress.csv, and TensorBoard events if it is installed
-    DIR/eval/seed_S_episodes.csv   one row per evaluation episode
-    DIR/eval/seed_S_trace.csv      z at every evaluation step (the figures' and diagnostics' input)
-    DIR/results.csv                all seeds' episodes, with normalised returns
-    DIR/report.md                  the paper's table, the diagnostics and the figures
-    DIR/diagnostics.json           the encoder diagnostics as numbers
-    DIR/figures/*.png, *.csv       Fig. 3, 4 and 5 and the points they show
+    DIR/run.json                          the resolved settings (a second run with other settings is refused)
+    DIR/data/task_XX/                     the offline datasets (``sb3-dora collect``)
+    DIR/models/METHOD/seed_S.zip          one trained model per method and seed (SB3 zip: ``DORA.load``)
+    DIR/logs/METHOD/seed_S/               training losses: progress.csv, and TensorBoard events if installed
+    DIR/eval/METHOD/seed_S_episodes.csv   one row per evaluation episode
+    DIR/eval/METHOD/seed_S_trace.csv      z at every evaluation step (the figures' and diagnostics' input)
+    DIR/results.csv                       every method's and seed's episodes, with normalised returns
+    DIR/report.md                         the paper's table (a row per method), the diagnostics, the figures
+    DIR/diagnostics.json                  the encoder diagnostics as numbers, per method and seed
+    DIR/figures/*.png, *.csv              Fig. 3, 4 and 5 and the points they show
 
 Every file is written under a temporary name and renamed when complete, so an interrupted run leaves only
 finished stages, and the same command again goes on from there: finished datasets, models and evaluations are
 reused, the report is rebuilt from them.
 
 Settings come from ``zoo_configs/dora.yml``: the env's entry (the paper's hyperparameters) with a named preset's
-replacements (``quickstart``, ``cpu``, ``paper``).
+replacements (``quickstart``, ``cpu``, ``paper``, ...), and, for each method the run compares, that method's
+entries of the config's ``methods:`` registry (``dora``, ``dora-nodebias``, ``escp``, ``focal``, ``corro``,
+``cql``, ``oracle``). Methods and seeds may be added to a run folder; its other settings may not change.
 """
 
 from __future__ import annotations
@@ -67,34 +69,98 @@ def load_presets(config: str | os.PathLike | None = None) -> dict[str, dict[str,
     return dict(content.get("presets") or {})
 
 
+def load_methods(config: str | os.PathLike | None = None) -> dict[str, dict[str, Any]]:
+    """The method registry of a DORA config (its ``methods:`` section).
+
+    :param config: a dora.yml, default the packaged ``zoo_configs/dora.yml``
+    :return: method name -> the DORA constructor entries that define it
+    """
+    path = Path(config) if config is not None else default_config_path("dora")
+    with open(path) as f:
+        content = yaml.safe_load(f) or {}
+    return {name: dict(entries or {}) for name, entries in (content.get("methods") or {"dora": {}}).items()}
+
+
+def merge(base: dict[str, Any], replacements: dict[str, Any]) -> dict[str, Any]:
+    """``base`` with ``replacements``, nested mappings merged key by key (``policy_kwargs`` keeps its ``net_arch``
+    when a method sets its encoder class), anything else replaced.
+
+    :return: a new dict
+    """
+    merged = copy.deepcopy(base)
+    for key, value in replacements.items():
+        if isinstance(value, dict) and isinstance(merged.get(key), dict):
+            merged[key] = merge(merged[key], value)
+        else:
+            merged[key] = copy.deepcopy(value)
+    return merged
+
+
+def resolve_methods(
+    chosen: Sequence[str] | dict[str, Any], registry: dict[str, dict[str, Any]], where: str
+) -> dict[str, dict[str, Any]]:
+    """The registry entries of the chosen methods, with a preset's own replacements for each.
+
+    :param chosen: method names, or a mapping of method name to replacements of its entries
+    :param registry: from :func:`load_methods`
+    :param where: what chose them, for the error message
+    :return: method name -> its entries, in the chosen order
+    :raises ValueError: for a method the registry does not define, or no method at all
+    """
+    chosen = dict(chosen) if isinstance(chosen, dict) else {name: {} for name in chosen}
+    if not chosen:
+        raise ValueError(f"{where} names no method: give at least one of {', '.join(registry)}.")
+    unknown = [name for name in chosen if name not in registry]
+    if unknown:
+        raise ValueError(
+            f"{where}: unknown method(s) {', '.join(unknown)}; the registry defines {', '.join(registry)}."
+        )
+    return {name: merge(registry[name], replacements or {}) for name, replacements in chosen.items()}
+
+
+def method_settings(settings: dict[str, Any], method: str) -> dict[str, Any]:
+    """DORA's constructor arguments of one method of a run: the run's ``dora`` with the method's entries.
+
+    :raises ValueError: if the run has no such method
+    """
+    if method not in settings["methods"]:
+        raise ValueError(f"The run has no method {method!r}; its methods are {', '.join(settings['methods'])}.")
+    return merge(settings["dora"], settings["methods"][method])
+
+
 def resolve_settings(
     env_id: str | None,
     preset: str,
     seeds: Sequence[int] | None = None,
     config: str | os.PathLike | None = None,
+    methods: Sequence[str] | None = None,
 ) -> dict[str, Any]:
-    """The settings of a run: the env's DORA entry with the preset's replacements.
+    """The settings of a run: the env's DORA entry with the preset's replacements, and the methods it runs.
 
     :param env_id: the family id, or None for the preset's ``env``
-    :param preset: a preset name of the config (``quickstart``, ``cpu``, ``paper``)
+    :param preset: a preset name of the config (``quickstart``, ``cpu``, ``paper``, ...)
     :param seeds: training seeds, default the preset's
     :param config: a dora.yml, default the packaged one
-    :return: ``env_id``, ``preset``, ``seeds``, ``collect`` (tasks, transitions, sac), ``dora`` (constructor
-        arguments), ``n_timesteps`` (CQL steps), ``evaluate`` (protocols, n_episodes)
-    :raises ValueError: for an unknown preset, a preset without env and no env given, or unknown keys
+    :param methods: names of the config's method registry, default the preset's ``methods`` (or ``dora``)
+    :return: ``env_id``, ``preset``, ``seeds``, ``methods`` (name -> registry entries), ``collect`` (tasks,
+        transitions, sac), ``dora`` (constructor arguments shared by the methods), ``n_timesteps`` (CQL steps),
+        ``evaluate`` (protocols, n_episodes)
+    :raises ValueError: for an unknown preset or method, a preset without env and no env given, or unknown keys
     """
     config_path = Path(config) if config is not None else default_config_path("dora")
     presets = load_presets(config_path)
     if preset not in presets:
         raise ValueError(f"Unknown preset {preset!r}: {config_path} defines {', '.join(presets) or 'none'}.")
     chosen = copy.deepcopy(presets[preset])
-    unknown = sorted(set(chosen) - {"env", "seeds", "collect", "dora", "evaluate"})
+    unknown = sorted(set(chosen) - {"env", "seeds", "methods", "collect", "dora", "evaluate"})
     if unknown:
-        raise ValueError(f"Preset {preset!r} has unknown keys {unknown}: use env, seeds, collect, dora, evaluate.")
+        raise ValueError(
+            f"Preset {preset!r} has unknown keys {unknown}: use env, seeds, methods, collect, dora, evaluate."
+        )
     env_id = env_id or chosen.get("env")
     if env_id is None:
         raise ValueError(f"Preset {preset!r} names no env: pass --env, e.g. --env DoraCheetahGravity-v0.")
-    dora = {**load_hyperparams(env_id, config_path), **(chosen.get("dora") or {})}
+    dora = merge(load_hyperparams(env_id, config_path), chosen.get("dora") or {})
     n_timesteps = int(float(dora.pop("n_timesteps")))
     dora.pop("dataset", None)  # the run's own data folder replaces it
     collect = dict(chosen.get("collect") or {})
@@ -105,10 +171,18 @@ def resolve_settings(
     seeds = [int(s) for s in (seeds if seeds is not None else chosen.get("seeds", [0]))]
     if not seeds:
         raise ValueError("Give at least one seed.")
+    registry = load_methods(config_path)
+    if methods is not None:
+        preset_methods = chosen.get("methods")
+        own = preset_methods if isinstance(preset_methods, dict) else {}
+        resolved = resolve_methods({m: own.get(m) or {} for m in methods}, registry, "--methods")
+    else:
+        resolved = resolve_methods(chosen.get("methods") or ["dora"], registry, f"Preset {preset!r}")
     return {
         "env_id": env_id,
         "preset": preset,
         "seeds": seeds,
+        "methods": resolved,
         "collect": collect,
         "dora": dora,
         "n_timesteps": n_timesteps,
@@ -117,7 +191,10 @@ def resolve_settings(
 
 
 def prepare_run(out: str | os.PathLike, settings: dict[str, Any]) -> Path:
-    """Create a run folder, or check that an existing one was made with the same settings (seeds may differ).
+    """Create a run folder, or check that an existing one was made with the same settings (seeds may differ,
+    methods may be added; a method already in the run must keep its entries).
+
+    ``run.json`` keeps every method the folder has run, so that ``report`` can show them all.
 
     :param out: the run folder
     :param settings: from :func:`resolve_settings`
@@ -126,17 +203,22 @@ def prepare_run(out: str | os.PathLike, settings: dict[str, Any]) -> Path:
     """
     out = Path(out)
     run_file = out / RUN_FILE
+    mine = json.loads(json.dumps(settings))
+    methods = dict(mine["methods"])
     if run_file.is_file():
         previous = json.loads(run_file.read_text())
-        mine = {k: v for k, v in json.loads(json.dumps(settings)).items() if k != "seeds"}
-        theirs = {k: v for k, v in previous.items() if k != "seeds"}
-        if mine != theirs:
-            changed = sorted(k for k in set(mine) | set(theirs) if mine.get(k) != theirs.get(k))
+        previous.setdefault("methods", {})
+        shared = {k: v for k, v in mine.items() if k not in ("seeds", "methods")}
+        theirs = {k: v for k, v in previous.items() if k not in ("seeds", "methods")}
+        changed = sorted(k for k in set(shared) | set(theirs) if shared.get(k) != theirs.get(k))
+        changed += [f"method {m}" for m in methods if m in previous["methods"] and previous["methods"][m] != methods[m]]
+        if changed:
             raise ValueError(
                 f"{out} holds a run with other settings (they differ in: {', '.join(changed)}); "
                 "use another --out, or delete that folder to start over."
             )
-    _write_atomic(run_file, json.dumps(settings, indent=2))
+        methods = {**previous["methods"], **methods}
+    _write_atomic(run_file, json.dumps({**mine, "methods": methods}, indent=2))
     return out
 
 
@@ -172,60 +254,67 @@ def collect_stage(out: Path, settings: dict[str, Any], n_jobs: int = 1, progress
     return out / "data"
 
 
-def model_path(out: Path, seed: int) -> Path:
-    """:return: where the run keeps the model of one seed."""
-    return out / "models" / f"seed_{seed}.zip"
+def model_path(out: Path, method: str, seed: int) -> Path:
+    """:return: where the run keeps the model of one method and seed."""
+    return out / "models" / method / f"seed_{seed}.zip"
 
 
-def log_path(out: Path, seed: int) -> Path:
-    """:return: the folder of one seed's training logs (``progress.csv``, TensorBoard events when installed)."""
-    return out / "logs" / f"seed_{seed}"
+def log_path(out: Path, method: str, seed: int) -> Path:
+    """:return: the folder of one training's logs (``progress.csv``, TensorBoard events when installed)."""
+    return out / "logs" / method / f"seed_{seed}"
 
 
-def train_stage(out: Path, settings: dict[str, Any], seed: int, progress_bar: bool = True) -> Path:
-    """Stage 2: train DORA with one seed on ``out/data`` (skipped when that seed's model exists).
+def train_stage(out: Path, settings: dict[str, Any], method: str, seed: int, progress_bar: bool = True) -> Path:
+    """Stage 2: train one method with one seed on ``out/data`` (skipped when that model exists).
 
     :return: the model's path
-    :raises ValueError: if the data has not been collected
+    :raises ValueError: if the data has not been collected, or the run has no such method
     """
     from sb3_dora import DORA
 
-    path = model_path(out, seed)
+    path = model_path(out, method, seed)
     if path.is_file():
         return path
+    kwargs = method_settings(settings, method)
     if not (out / "data").is_dir():
         raise ValueError(f"No data in {out / 'data'}: run `sb3-dora run --out {out}` (or its collect stage) first.")
-    model = DORA(dataset=out / "data", seed=seed, **copy.deepcopy(settings["dora"]))
-    model.set_logger(configure(str(log_path(out, seed)), LOG_FORMATS))
+    model = DORA(dataset=out / "data", seed=seed, **kwargs)
+    model.set_logger(configure(str(log_path(out, method, seed)), LOG_FORMATS))
     model.learn(settings["n_timesteps"], progress_bar=progress_bar)
     with written_atomically(path) as tmp:
         model.save(tmp)
     return path
 
 
-def eval_paths(out: Path, seed: int) -> tuple[Path, Path]:
-    """:return: the episodes CSV and the trace CSV of one seed's evaluation."""
-    return out / "eval" / f"seed_{seed}_episodes.csv", out / "eval" / f"seed_{seed}_trace.csv"
+def eval_paths(out: Path, method: str, seed: int) -> tuple[Path, Path]:
+    """:return: the episodes CSV and the trace CSV of one method's and seed's evaluation."""
+    folder = out / "eval" / method
+    return folder / f"seed_{seed}_episodes.csv", folder / f"seed_{seed}_trace.csv"
 
 
-def evaluate_stage(out: Path, settings: dict[str, Any], seed: int, progress_bar: bool = True) -> tuple[Path, Path]:
-    """Stage 3: evaluate one seed's model under the preset's protocols (skipped when done).
+def evaluate_stage(
+    out: Path, settings: dict[str, Any], method: str, seed: int, progress_bar: bool = True
+) -> tuple[Path, Path]:
+    """Stage 3: evaluate one model under the preset's protocols (skipped when done).
 
-    The evaluation seed is the training seed, so each seed meets other initial states and task changes.
+    The evaluation seed is the training seed, so each seed meets other initial states and task changes, and
+    every method meets the same ones.
 
     :return: the episodes CSV and the trace CSV
-    :raises ValueError: if that seed's model has not been trained
+    :raises ValueError: if that model has not been trained
     """
     from sb3_dora import DORA
     from sb3_dora.data.dataset import MultiTaskDataset
     from sb3_dora.evaluation import evaluate
 
-    episodes_path, trace_path = eval_paths(out, seed)
+    episodes_path, trace_path = eval_paths(out, method, seed)
     if episodes_path.is_file() and trace_path.is_file():
         return episodes_path, trace_path
-    path = model_path(out, seed)
+    path = model_path(out, method, seed)
     if not path.is_file():
-        raise ValueError(f"No model {path}: train it first (`sb3-dora train --out {out} --seeds {seed}`).")
+        raise ValueError(
+            f"No model {path}: train it first (`sb3-dora train --out {out} --methods {method} --seeds {seed}`)."
+        )
     model = DORA.load(path, device="cpu")
     return_range = MultiTaskDataset.load(out / "data", history_len=model.history_len).return_range()
     spec = settings["evaluate"]
@@ -237,6 +326,7 @@ def evaluate_stage(out: Path, settings: dict[str, Any], seed: int, progress_bar:
         n_episodes=int(spec.get("n_episodes", 1)),
         seed=seed,
         max_episode_steps=spec.get("max_episode_steps"),
+        label=method,
         record_latents=True,
         progress_bar=progress_bar,
     )
@@ -261,7 +351,7 @@ def _behaviour_policies(data: Path) -> dict[str, Any] | None:
 
 
 def seed_diagnostics(model: Any, trace: pd.DataFrame, points: pd.DataFrame | None) -> dict[str, Any]:
-    """The encoder diagnostics of one seed.
+    """The encoder diagnostics of one seed (none for a model without context: its trace holds no z).
 
     :param model: the trained model
     :param trace: its evaluation trace
@@ -271,9 +361,11 @@ def seed_diagnostics(model: Any, trace: pd.DataFrame, points: pd.DataFrame | Non
     from sb3_dora import diagnostics
 
     result: dict[str, Any] = {}
+    if not any(column.startswith("z_") for column in trace.columns):
+        return result
+    z_cols = diagnostics.latent_columns(trace)
     if points is not None:
         result["policy_bias_ratio"] = diagnostics.policy_bias_ratio(points)
-    z_cols = diagnostics.latent_columns(trace)
     for protocol, rows in trace.groupby("protocol", sort=False):
         if rows["task_changed"].any():
             latency = diagnostics.adaptation_latency(rows, model.history_len)["latency"]
@@ -295,25 +387,61 @@ def _most_changes(trace: pd.DataFrame) -> str | None:
     return str(changes.idxmax()) if len(changes) and changes.max() > 0 else None
 
 
-def report_stage(out: Path, settings: dict[str, Any], seeds: Sequence[int] | None = None) -> Path:
+#: Fig. 4 compares these two methods in the same episode when a run has both (as the paper's figure does).
+TRACKING_PAIR = ("dora", "escp")
+
+
+def _tracking_figure(traces: dict[str, pd.DataFrame], figures: Path, env_id: str) -> None:
+    """Fig. 4: z along the non-stationary episode with the most changes, for DORA and offline ESCP together when
+    the run has both (the same seeded episode: same start, same task changes), else for its first method with z."""
+    from sb3_dora import plotting
+
+    with_z = [m for m, trace in traces.items() if any(c.startswith("z_") for c in trace.columns)]
+    shown = [m for m in TRACKING_PAIR if m in with_z]
+    shown = shown if len(shown) == 2 else with_z[:1]
+    if not shown:
+        return
+    protocol = _most_changes(traces[shown[0]])
+    if protocol is None:
+        return
+    first = plotting.tracking_points(traces[shown[0]], protocol)
+    frames = [first.assign(method=shown[0])]
+    for method in shown[1:]:
+        frames.append(
+            plotting.tracking_points(traces[method], protocol, episode=first.attrs["episode"]).assign(method=method)
+        )
+    points = pd.concat(frames, ignore_index=True)
+    _write_csv(points, figures / "fig4_tracking.csv")
+    plotting.plot_tracking(points, figures / "fig4_tracking.png", f"{env_id}: {protocol} episode")
+
+
+def report_stage(
+    out: Path, settings: dict[str, Any], seeds: Sequence[int] | None = None, methods: Sequence[str] | None = None
+) -> Path:
     """Stage 4: results CSV, figures, diagnostics and the markdown report, rebuilt from the evaluations.
 
     :param seeds: the seeds to report, default the settings'
+    :param methods: the methods to report, default the settings'
     :return: the report's path
-    :raises ValueError: if a seed has not been evaluated
+    :raises ValueError: if a method's seed has not been evaluated
     """
     from sb3_dora import DORA, plotting
     from sb3_dora.diagnostics import behaviour_latents
     from sb3_dora.evaluation import interquartile_means, results_table
 
     seeds = list(settings["seeds"] if seeds is None else seeds)
+    methods = list(settings["methods"] if methods is None else methods)
     frames, traces = [], {}
-    for seed in seeds:
-        episodes_path, trace_path = eval_paths(out, seed)
-        if not episodes_path.is_file():
-            raise ValueError(f"Seed {seed} has not been evaluated: run `sb3-dora evaluate --out {out} --seeds {seed}`.")
-        frames.append(pd.read_csv(episodes_path))
-        traces[seed] = pd.read_csv(trace_path)
+    for method in methods:
+        for seed in seeds:
+            episodes_path, trace_path = eval_paths(out, method, seed)
+            if not episodes_path.is_file():
+                raise ValueError(
+                    f"Method {method}, seed {seed} has not been evaluated: run "
+                    f"`sb3-dora evaluate --out {out} --methods {method} --seeds {seed}`."
+                )
+            frames.append(pd.read_csv(episodes_path))
+            traces[method, seed] = pd.read_csv(trace_path)
     results = pd.concat(frames, ignore_index=True)
     _write_csv(results, out / "results.csv")
     iqm = interquartile_means(results)
@@ -321,46 +449,60 @@ def report_stage(out: Path, settings: dict[str, Any], seeds: Sequence[int] | Non
 
     env_id, figures = settings["env_id"], out / "figures"
     policies = _behaviour_policies(out / "data")
-    diagnostics: dict[str, Any] = {}
-    for seed in seeds:
-        model = DORA.load(model_path(out, seed), device="cpu")
-        points = (
-            None if policies is None else behaviour_latents(model.policy.context_encoder, env_id, policies, seed=seed)
-        )
-        diagnostics[str(seed)] = seed_diagnostics(model, traces[seed], points)
-        if seed == seeds[0]:  # the figures show the first seed, as the paper's show one run
-            scatter = plotting.latent_scatter_points(traces[seed], "iid", seed=seed)
-            _write_csv(scatter, figures / "fig3_latent_scatter.csv")
-            plotting.plot_latent_scatter(scatter, figures / "fig3_latent_scatter.png", f"{env_id}: IID test windows")
-            ns = _most_changes(traces[seed])
-            if ns is not None:
-                tracking = plotting.tracking_points(traces[seed], ns)
-                _write_csv(tracking, figures / "fig4_tracking.csv")
-                plotting.plot_tracking(tracking, figures / "fig4_tracking.png", f"{env_id}: {ns} episode")
+    diagnostics: dict[str, dict[str, Any]] = {}
+    for method in methods:
+        diagnostics[method] = {}
+        for seed in seeds:
+            model = DORA.load(model_path(out, method, seed), device="cpu")
+            trace = traces[method, seed]
+            has_z = model.latent_dim > 0
+            points = None
+            if has_z and policies is not None:
+                points = behaviour_latents(model.policy.context_encoder, env_id, policies, seed=seed)
+            diagnostics[method][str(seed)] = seed_diagnostics(model, trace, points)
+            if seed != seeds[0] or not has_z:  # the figures show the first seed, as the paper's show one run
+                continue
+            scatter = plotting.latent_scatter_points(trace, "iid", seed=seed)
+            _write_csv(scatter, figures / f"fig3_latent_scatter_{method}.csv")
+            title = f"{env_id}, {method}: IID test windows" + (" (t-SNE)" if model.latent_dim > 2 else "")
+            plotting.plot_latent_scatter(scatter, figures / f"fig3_latent_scatter_{method}.png", title)
             if points is not None:
-                _write_csv(points, figures / "fig5_debias.csv")
-                plotting.plot_debias(points, figures / "fig5_debias.png", f"{env_id}: debias check")
+                _write_csv(points, figures / f"fig5_debias_{method}.csv")
+                plotting.plot_debias(points, figures / f"fig5_debias_{method}.png", f"{env_id}, {method}: debias check")
+    _tracking_figure({m: traces[m, seeds[0]] for m in methods}, figures, env_id)
     _write_atomic(out / "diagnostics.json", json.dumps(diagnostics, indent=2))
-    return _write_atomic(out / "report.md", _report_markdown(settings, seeds, results, table, diagnostics, figures))
+    markdown = _report_markdown(settings, seeds, methods, results, table, diagnostics, figures, policies is not None)
+    return _write_atomic(out / "report.md", markdown)
+
+
+def _diagnostic_cell(value: Any) -> str:
+    if isinstance(value, dict):
+        median = "-" if value["median"] is None else f"{value['median']:.0f}"
+        return f"{median} ({value['followed']}/{value['changes']} followed)"
+    return "-" if value is None else f"{value:.3f}"
 
 
 def _report_markdown(
     settings: dict[str, Any],
     seeds: list[int],
+    methods: list[str],
     results: pd.DataFrame,
     table: str,
-    diagnostics: dict[str, Any],
+    diagnostics: dict[str, dict[str, Any]],
     figures: Path,
+    has_policies: bool,
 ) -> str:
     r_min, r_max = float(results["r_min"].iloc[0]), float(results["r_max"].iloc[0])
     lines = [
-        f"# DORA on {settings['env_id']} (preset `{settings['preset']}`, seeds {', '.join(map(str, seeds))})",
+        f"# {settings['env_id']}: {', '.join(methods)} (preset `{settings['preset']}`, seeds "
+        f"{', '.join(map(str, seeds))})",
         "",
         "## Normalised return",
         "",
         "Mean +- std over seeds of each seed's mean normalised return over the 10 test tasks of each protocol "
         "(`iid`, `ood`: stationary; `nsK`: a new task every K steps), and the interquartile mean with its 95% "
-        "stratified-bootstrap interval (rliable) over seeds x tasks (it resamples seeds: one seed gives a point).",
+        "stratified-bootstrap interval (rliable) over seeds x tasks (it resamples seeds: one seed gives a point). "
+        "Every method meets the same initial states and task changes.",
         "",
         table,
         "",
@@ -376,29 +518,32 @@ def _report_markdown(
         "- latency: transitions of the new dynamics seen before z is nearer the new task's mean than the old "
         "one's, median over the changes it followed.",
         "",
+        "Methods without a context encoder (`cql`, `oracle`) have no z and no diagnostics.",
+        "",
     ]
-    columns = sorted({key for seed in diagnostics.values() for key in seed})
-    lines += ["| seed | " + " | ".join(columns) + " |", "|" + "---|" * (len(columns) + 1)]
-    for seed, values in diagnostics.items():
-        cells = []
-        for key in columns:
-            value = values.get(key)
-            if isinstance(value, dict):
-                median = "-" if value["median"] is None else f"{value['median']:.0f}"
-                cells.append(f"{median} ({value['followed']}/{value['changes']} followed)")
-            else:
-                cells.append("-" if value is None else f"{value:.3f}")
-        lines.append(f"| {seed} | " + " | ".join(cells) + " |")
+    columns = sorted({key for method in diagnostics.values() for seed in method.values() for key in seed})
+    lines += ["| method | seed | " + " | ".join(columns) + " |", "|" + "---|" * (len(columns) + 2)]
+    for method, per_seed in diagnostics.items():
+        for seed, values in per_seed.items():
+            if values:
+                lines.append(
+                    f"| {method} | {seed} | " + " | ".join(_diagnostic_cell(values.get(k)) for k in columns) + " |"
+                )
     lines += ["", "## Figures", ""]
-    for name, caption in (
-        ("fig3_latent_scatter.png", "Fig. 3: z of IID test windows, coloured by the true log-parameter"),
-        ("fig4_tracking.png", "Fig. 4: z and the true parameter along one non-stationary episode"),
-        ("fig5_debias.png", "Fig. 5: two behaviour policies in 5 unseen dynamics (marker: policy)"),
-    ):
+    captions = [
+        (f"fig3_latent_scatter_{m}.png", f"Fig. 3 ({m}): z of IID test windows, coloured by the true log-parameter")
+        for m in methods
+    ]
+    captions.append(("fig4_tracking.png", "Fig. 4: z and the true parameter along one non-stationary episode"))
+    captions += [
+        (f"fig5_debias_{m}.png", f"Fig. 5 ({m}): two behaviour policies in 5 unseen dynamics (marker: policy)")
+        for m in methods
+    ]
+    for name, caption in captions:
         if (figures / name).is_file():
             lines += [f"![{caption}](figures/{name})", ""]
-        elif name.startswith("fig5"):
-            lines += ["Fig. 5 and the policy-bias ratio need the SAC models of two tasks in the data (none here).", ""]
+    if not has_policies:
+        lines += ["Fig. 5 and the policy-bias ratio need the SAC models of two tasks in the data (none here).", ""]
     lines += ["## Settings", "", "```yaml", yaml.safe_dump(settings, sort_keys=False).rstrip(), "```", ""]
     return "\n".join(lines)
 
@@ -411,6 +556,7 @@ def run(
     n_jobs: int = 1,
     config: str | os.PathLike | None = None,
     progress_bar: bool = True,
+    methods: Sequence[str] | None = None,
 ) -> Path:
     """Collect, train, evaluate and report, reusing whatever stage an earlier run finished.
 
@@ -421,22 +567,27 @@ def run(
     :param n_jobs: collection worker processes
     :param config: a dora.yml, default the packaged one
     :param progress_bar: progress bars for the long stages
+    :param methods: methods of the config's registry, default the preset's
     :return: the report's path
     """
-    settings = resolve_settings(env_id, preset, seeds, config)
+    settings = resolve_settings(env_id, preset, seeds, config, methods)
     out = prepare_run(out, settings)
     collect_stage(out, settings, n_jobs=n_jobs, progress_bar=progress_bar)
-    for seed in settings["seeds"]:
-        train_stage(out, settings, seed, progress_bar=progress_bar)
-    for seed in settings["seeds"]:
-        evaluate_stage(out, settings, seed, progress_bar=progress_bar)
+    for method in settings["methods"]:
+        for seed in settings["seeds"]:
+            train_stage(out, settings, method, seed, progress_bar=progress_bar)
+    for method in settings["methods"]:
+        for seed in settings["seeds"]:
+            evaluate_stage(out, settings, method, seed, progress_bar=progress_bar)
     return report_stage(out, settings)
 
 
 __all__ = [
     "collect_stage",
     "evaluate_stage",
+    "load_methods",
     "load_presets",
+    "method_settings",
     "prepare_run",
     "read_settings",
     "report_stage",

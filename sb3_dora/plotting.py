@@ -78,21 +78,26 @@ def latent_scatter_points(
     )
 
 
-def tracking_points(trace: pd.DataFrame, protocol: str = "ns50") -> pd.DataFrame:
-    """The data of Fig. 4: the longest episode of a non-stationary protocol, step by step.
+def tracking_points(
+    trace: pd.DataFrame, protocol: str = "ns50", episode: tuple[int, int] | None = None
+) -> pd.DataFrame:
+    """The data of Fig. 4: one episode of a non-stationary protocol, step by step.
 
     :param trace: a trace with ``z_*`` columns
     :param protocol: a non-stationary protocol of the trace
-    :return: ``step``, ``parameter`` (the true ``u / U_MAX``), ``task_changed`` and the ``z_*`` columns
+    :param episode: ``(task, episode)`` to show (another method's, to compare two methods in the same seeded
+        episode), default the protocol's longest
+    :return: ``step``, ``parameter`` (the true ``u / U_MAX``), ``task_changed`` and the ``z_*`` columns; its
+        ``attrs["episode"]`` is the ``(task, episode)`` shown
     """
     rows = trace[trace["protocol"] == protocol]
     if rows.empty:
         raise ValueError(f"The trace has no {protocol!r} rows: evaluate that protocol with record_latents=True.")
-    lengths = rows.groupby(["task", "episode"]).size()
-    task, episode = lengths.idxmax()
-    episode_rows = rows[(rows["task"] == task) & (rows["episode"] == episode)].sort_values("step")
+    task, number = rows.groupby(["task", "episode"]).size().idxmax() if episode is None else episode
+    episode_rows = rows[(rows["task"] == task) & (rows["episode"] == number)].sort_values("step")
     points = episode_rows[["step", "task_changed", *latent_columns(rows)]].reset_index(drop=True)
     points.insert(1, "parameter", episode_rows["log_scale"].to_numpy() / U_MAX)
+    points.attrs["episode"] = (int(task), int(number))
     return points
 
 
@@ -123,16 +128,24 @@ def plot_latent_scatter(points: pd.DataFrame, path: str | os.PathLike, title: st
 def plot_tracking(points: pd.DataFrame, path: str | os.PathLike, title: str = "") -> Path:
     """Fig. 4: ``z`` and the true parameter along one non-stationary episode.
 
-    :param points: from :func:`tracking_points`
+    :param points: from :func:`tracking_points`; with a ``method`` column, the rows of several methods in the same
+        episode (one line style per method, as the paper's figure compares DORA with offline ESCP)
     :param path: the PNG to write
     :param title: the figure's title
     :return: the path written
     """
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(7, 3))
-    ax.step(points["step"], points["parameter"], where="post", color="black", label="true u / 1.8")
-    for column in latent_columns(points):
-        ax.plot(points["step"], points[column], label=column)
+    methods = list(dict.fromkeys(points["method"])) if "method" in points else [None]
+    longest = max(methods, key=lambda m: len(points) if m is None else int((points["method"] == m).sum()))
+    truth = points if longest is None else points[points["method"] == longest]
+    ax.step(truth["step"], truth["parameter"], where="post", color="black", label="true u / 1.8")
+    for method, style in zip(methods, ["-", "--", ":", "-."] * len(methods), strict=False):
+        rows = points if method is None else points[points["method"] == method]
+        for column in latent_columns(rows):
+            if rows[column].notna().any():
+                label = column if method is None else f"{method} {column}"
+                ax.plot(rows["step"], rows[column], style, label=label)
     ax.set(xlabel="step", ylabel="value", title=title or "Representation tracking in non-stationary dynamics")
     ax.legend(loc="upper right", fontsize="small")
     return _save(fig, path)

@@ -20,6 +20,26 @@ DoraPendulumGravity-v0:
   dataset: data/none
   beta: 1.0
   encoder_steps: 1000
+methods:
+  dora: {}
+  escp:
+    policy_kwargs:
+      context_encoder_class: EscpEncoder
+  focal:
+    latent_dim: 4
+    policy_kwargs:
+      context_encoder_class: FocalEncoder
+      context_encoder_kwargs:
+        net_arch: [8]
+  cql:
+    latent_dim: 0
+    policy_kwargs:
+      context_encoder_class: NoContextEncoder
+  oracle:
+    latent_dim: 0
+    observe_task: true
+    policy_kwargs:
+      context_encoder_class: NoContextEncoder
 presets:
   tiny:
     env: DoraPendulumGravity-v0
@@ -68,25 +88,27 @@ def test_a_run_writes_every_stage(finished_run: Path) -> None:
     settings = json.loads((out / "run.json").read_text())
     assert settings["env_id"] == "DoraPendulumGravity-v0" and settings["seeds"] == [0, 1]
     assert settings["dora"]["encoder_steps"] == 40 and settings["n_timesteps"] == 20
+    assert list(settings["methods"]) == ["dora"]  # a preset without methods runs DORA alone
     assert sorted(p.name for p in (out / "data").iterdir()) == ["task_00", "task_09"]
     for seed in (0, 1):
-        model = DORA.load(out / "models" / f"seed_{seed}.zip")
+        model = DORA.load(out / "models" / "dora" / f"seed_{seed}.zip")
         assert model.num_timesteps == 20 and model.encoder_trained
     results = pd.read_csv(out / "results.csv")
     assert len(results) == 2 * 2 * 10  # seeds x protocols x test tasks
     assert set(results["protocol"]) == {"iid", "ns10"} and results["normalized_return"].notna().all()
     report = (out / "report.md").read_text()
-    assert "| DoraPendulumGravity-v0 | DORA |" in report and "ns10" in report and "IQM" in report
+    assert "| DoraPendulumGravity-v0 | dora |" in report and "ns10" in report and "IQM" in report
+    assert set(results["method"]) == {"dora"}
     diagnostics = json.loads((out / "diagnostics.json").read_text())
-    assert set(diagnostics) == {"0", "1"}
-    assert {"policy_bias_ratio", "probe_r2_iid", "latency_ns10"} <= set(diagnostics["0"])
+    assert set(diagnostics) == {"dora"} and set(diagnostics["dora"]) == {"0", "1"}
+    assert {"policy_bias_ratio", "probe_r2_iid", "latency_ns10"} <= set(diagnostics["dora"]["0"])
     # The figures and the points they show.
-    for name in ("fig3_latent_scatter", "fig4_tracking", "fig5_debias"):
+    for name in ("fig3_latent_scatter_dora", "fig4_tracking", "fig5_debias_dora"):
         assert (out / "figures" / f"{name}.png").read_bytes()[:4] == b"\x89PNG"
         assert f"figures/{name}.png" in report
     iid_steps = int(results[(results.seed == 0) & (results.protocol == "iid")]["length"].sum())
-    assert len(pd.read_csv(out / "figures" / "fig3_latent_scatter.csv")) == min(200, iid_steps)
-    assert len(pd.read_csv(out / "figures" / "fig5_debias.csv")) == 5 * 2 * 20  # dynamics x policies x rollouts
+    assert len(pd.read_csv(out / "figures" / "fig3_latent_scatter_dora.csv")) == min(200, iid_steps)
+    assert len(pd.read_csv(out / "figures" / "fig5_debias_dora.csv")) == 5 * 2 * 20  # dynamics x policies x rollouts
     assert pd.read_csv(out / "figures" / "fig4_tracking.csv")["task_changed"].sum() >= 1
     assert not list(out.rglob(".*.tmp*"))  # no temporary left behind
 
@@ -94,7 +116,8 @@ def test_a_run_writes_every_stage(finished_run: Path) -> None:
 def test_a_second_run_reuses_the_finished_stages(
     finished_run: Path, tiny_config: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    stamps = {p: p.stat().st_mtime_ns for p in [*finished_run.glob("models/*"), *finished_run.glob("eval/*")]}
+    stamps = {p: p.stat().st_mtime_ns for p in [*finished_run.glob("models/*/*"), *finished_run.glob("eval/*/*")]}
+    assert stamps
 
     def no_training(*args, **kwargs):
         raise AssertionError("a finished stage ran again")
@@ -105,7 +128,7 @@ def test_a_second_run_reuses_the_finished_stages(
     assert code == 0
     assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
     printed = capsys.readouterr().out
-    assert "| DoraPendulumGravity-v0 | DORA |" in printed and f"report: {finished_run.resolve()}" in printed
+    assert "| DoraPendulumGravity-v0 | dora |" in printed and f"report: {finished_run.resolve()}" in printed
 
 
 def test_stage_subcommands_and_refused_settings(
@@ -147,7 +170,47 @@ def test_report_without_behaviour_models_skips_the_debias_study(finished_run: Pa
         path.unlink()
     main(["report", "--out", str(run)])
     assert "Fig. 5 and the policy-bias ratio need the SAC models" in (run / "report.md").read_text()
-    assert "policy_bias_ratio" not in json.loads((run / "diagnostics.json").read_text())["0"]
-    assert (run / "figures" / "fig3_latent_scatter.png").is_file() and not (
-        run / "figures" / "fig5_debias.png"
+    assert "policy_bias_ratio" not in json.loads((run / "diagnostics.json").read_text())["dora"]["0"]
+    assert (run / "figures" / "fig3_latent_scatter_dora.png").is_file() and not (
+        run / "figures" / "fig5_debias_dora.png"
     ).exists()
+
+
+def test_methods_side_by_side(
+    finished_run: Path, tiny_config: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    run = tmp_path / "methods"
+    shutil.copytree(finished_run, run)
+    methods = "dora,escp,focal,cql,oracle"
+    args = ["run", "--preset", "tiny", "--config", str(tiny_config), "--out", str(run), "--seeds", "0"]
+    assert main([*args, "--methods", methods, "--no-progress"]) == 0
+    # The dora models of the first run are reused; one model per added method.
+    assert sorted(p.parent.name for p in run.glob("models/*/seed_0.zip")) == sorted(methods.split(","))
+    results = pd.read_csv(run / "results.csv")
+    assert list(dict.fromkeys(results["method"])) == methods.split(",")
+    report = (run / "report.md").read_text()
+    for method in methods.split(","):
+        assert f"| DoraPendulumGravity-v0 | {method} |" in report
+    diagnostics = json.loads((run / "diagnostics.json").read_text())
+    assert diagnostics["cql"]["0"] == {} and "probe_r2_iid" in diagnostics["focal"]["0"]
+    for method in ("dora", "escp", "focal"):  # Fig. 3 for every encoder (t-SNE for FOCAL's 4-D z)
+        assert (run / "figures" / f"fig3_latent_scatter_{method}.png").is_file()
+    assert not (run / "figures" / "fig3_latent_scatter_cql.png").exists()
+    tracking = pd.read_csv(run / "figures" / "fig4_tracking.csv")  # DORA and ESCP in the same episode
+    assert set(tracking["method"]) == {"dora", "escp"}
+    steps = tracking.groupby("method")["step"].apply(list)
+    common = min(len(steps["dora"]), len(steps["escp"]))
+    assert steps["dora"][:common] == steps["escp"][:common]
+    # The oracle's observations carry u: its model was trained and evaluated on them.
+    oracle = DORA.load(run / "models" / "oracle" / "seed_0.zip")
+    assert oracle.observe_task and oracle.observation_space.shape == (10,)
+    # An unknown method is refused by name, and a method's changed entries are refused.
+    assert main([*args, "--methods", "dora,nope"]) == 1
+    assert "unknown method(s) nope" in capsys.readouterr().err
+    other = tiny_config.parent / "methods.yml"
+    other.write_text(TINY_DORA_YAML.replace("latent_dim: 4", "latent_dim: 5"))
+    code = main(["run", "--preset", "tiny", "--config", str(other), "--out", str(run), "--methods", "focal"])
+    assert code == 1 and "method focal" in capsys.readouterr().err
+    # A stage on the existing run for a method it has not run names the command that adds it.
+    assert main(["evaluate", "--out", str(finished_run), "--methods", "escp"]) == 1
+    assert "has not run escp" in capsys.readouterr().err

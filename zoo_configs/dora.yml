@@ -56,10 +56,48 @@ DoraPendulumGravity-v0:
   beta: 1.0
   encoder_steps: 400000
 
+# The method registry of `sb3-dora run --methods ...` (rl-zoo ignores this key: it is not an env id). Each method
+# is DORA's two-stage training with these entries replacing the env's settings above (policy_kwargs merged key
+# by key); every method shares the contextual CQL stage and the evaluation, as the paper's baselines do. The
+# encoders' own constants are their constructors' defaults (the reference code's): see sb3_dora/encoders/.
+methods:
+  dora: {}
+  # DORA without the debias loss (the paper's ablation, beta = 0).
+  dora-nodebias:
+    beta: 0.0
+  # Offline ESCP: the same GRU encoder trained with ESCP's RMDM loss; z is 2-D as in ESCP.
+  escp:
+    policy_kwargs:
+      context_encoder_class: EscpEncoder
+  # FOCAL: a transition MLP averaged over the window, distance metric loss; its latent_size default, 20.
+  focal:
+    latent_dim: 20
+    policy_kwargs:
+      context_encoder_class: FocalEncoder
+  # CORRO: a unit-norm transition encoder, InfoNCE with CVAE negatives, mean aggregation; Walker's latent, 32.
+  corro:
+    latent_dim: 32
+    policy_kwargs:
+      context_encoder_class: CorroEncoder
+  # Reference rows the paper does not report. cql: no context (z empty), the lower bound.
+  cql:
+    latent_dim: 0
+    policy_kwargs:
+      context_encoder_class: NoContextEncoder
+  # oracle: the true task parameter u in the observation (offline from the datasets' task metadata, online from
+  # gymnasium.make(..., observe_task=True)): the upper bound of a perfect encoder.
+  oracle:
+    latent_dim: 0
+    observe_task: true
+    policy_kwargs:
+      context_encoder_class: NoContextEncoder
+
 # Named presets of `sb3-dora run` (and of `python -m sb3_dora.zoo --preset NAME`): each replaces entries of the
 # env's settings above. rl-zoo ignores this key (it is not an env id).
 #   env:      the env id used when the command names none
-#   seeds:    training seeds (each seed trains and evaluates one model)
+#   seeds:    training seeds (each method and seed trains and evaluates one model)
+#   methods:  methods of the registry above (default [dora]); a mapping name -> entries replaces some of a
+#             method's entries for this preset only
 #   collect:  tasks and transitions per task of the behaviour data; sac: entries replacing zoo_configs/sac.yml's
 #   dora:     entries replacing the env's DORA settings above
 #   evaluate: protocols (sb3_dora.evaluation.PROTOCOLS) and episodes per test task
@@ -107,6 +145,40 @@ presets:
         net_arch: [128, 128]
     evaluate:
       protocols: [iid, ood, ns50, ns30, ns10]
+      n_episodes: 1
+  # The seven-method comparison of benchmarks/RESULTS.md: HalfCheetah-gravity (smooth returns: no
+  # balance-or-fall), 10 training tasks x 12,000 SAC transitions, 3 seeds, a budget of about an hour on a
+  # 2-core CPU. CORRO's CVAE gets 10 epochs (its reference 100 would cost more than its encoder here).
+  compare:
+    env: DoraCheetahGravity-v0
+    seeds: [0, 1, 2]
+    methods:
+      dora: {}
+      dora-nodebias: {}
+      escp: {}
+      focal: {}
+      corro:
+        policy_kwargs:
+          context_encoder_kwargs:
+            cvae_epochs: 10
+      cql: {}
+      oracle: {}
+    collect:
+      transitions: 12000
+      sac:
+        learning_starts: 1000
+        batch_size: 128
+        policy_kwargs:
+          net_arch: [64, 64]
+    dora:
+      n_timesteps: 10000
+      encoder_steps: 3000
+      batch_size: 128
+      cql_n_actions: 4
+      policy_kwargs:
+        net_arch: [64, 64]
+    evaluate:
+      protocols: [iid, ood, ns50]
       n_episodes: 1
   # The paper's protocol: its budgets (zoo_configs/sac.yml and the entries above) and five seeds.
   paper:
