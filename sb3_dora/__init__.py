@@ -6,8 +6,25 @@ Importing it registers the ``nonstationary_envs`` environments with Gymnasium.
 
 import nonstationary_envs  # noqa: F401  (registers the Dora* env ids)
 from sb3_dora.dora import DORA, DoraPolicy
-from sb3_dora.encoders import ContextEncoder, DoraEncoder
+from sb3_dora.encoders import (
+    ContextEncoder,
+    CorroEncoder,
+    DoraEncoder,
+    EscpEncoder,
+    FocalEncoder,
+    NoContextEncoder,
+)
 
 __version__ = "0.1.0"
 
-__all__ = ["DORA", "ContextEncoder", "DoraEncoder", "DoraPolicy", "__version__"]
+__all__ = [
+    "DORA",
+    "ContextEncoder",
+    "CorroEncoder",
+    "DoraEncoder",
+    "DoraPolicy",
+    "EscpEncoder",
+    "FocalEncoder",
+    "NoContextEncoder",
+    "__version__",
+]

@@ -272,3 +272,19 @@ def test_actor_log_std_lower_bound(random_collected: Path) -> None:
         actor.log_std.weight.zero_()
         _, std = actor.distribution(th.zeros(3, 11))
     th.testing.assert_close(std, th.full((3, 1), float(np.exp(-5.0))))
+
+
+def test_authors_growing_buffer_grows_by_one_transition_per_step(
+    random_collected: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    model = DORA(dataset=random_collected, **{**TINY_DORA, "encoder_steps": 0}, authors_growing_buffer=True)
+    sizes = []
+    sample = model.dataset.sample_windows
+
+    def recording(batch_size, rng, buffer_size=None):
+        sizes.append(buffer_size)
+        return sample(batch_size, rng, buffer_size=buffer_size)
+
+    monkeypatch.setattr(model.dataset, "sample_windows", recording)
+    model.train_encoder(3)
+    assert sizes == [20_001, 20_002, 20_003]
