@@ -66,16 +66,19 @@ def latent_scatter_points(
     :param protocol: the protocol whose windows are drawn (the paper: IID test tasks)
     :param n_windows: windows drawn (fewer if the trace is shorter; the paper: 200)
     :param seed: seed of the draw and of t-SNE
-    :return: ``x``, ``y`` (``z`` or its t-SNE), ``task``, ``log_scale``
+    :return: ``x``, ``y`` (``z`` or its t-SNE), ``task``, ``log_scale``; ``attrs["axes"]`` names the axes
     """
     rows = trace[trace["protocol"] == protocol]
     if rows.empty:
         raise ValueError(f"The trace has no {protocol!r} rows: evaluate that protocol with record_latents=True.")
     rows = rows.sample(n=min(n_windows, len(rows)), random_state=seed)
-    xy = two_dimensional(rows[latent_columns(rows)].to_numpy(), seed)
-    return pd.DataFrame(
+    columns = latent_columns(rows)
+    xy = two_dimensional(rows[columns].to_numpy(), seed)
+    points = pd.DataFrame(
         {"x": xy[:, 0], "y": xy[:, 1], "task": rows["task_index"].to_numpy(), "log_scale": rows["log_scale"].to_numpy()}
     )
+    points.attrs["axes"] = ("t-SNE 1", "t-SNE 2") if len(columns) > 2 else ("z_0", "z_1")
+    return points
 
 
 def tracking_points(
@@ -121,7 +124,8 @@ def plot_latent_scatter(points: pd.DataFrame, path: str | os.PathLike, title: st
     fig, ax = plt.subplots(figsize=(4.5, 4))
     scatter = ax.scatter(points["x"], points["y"], c=points["log_scale"], cmap="viridis", s=14)
     fig.colorbar(scatter, ax=ax, label="true log-parameter u")
-    ax.set(xlabel="z_0", ylabel="z_1", title=title or "Representations of IID test windows")
+    xlabel, ylabel = points.attrs.get("axes", ("z_0", "z_1"))
+    ax.set(xlabel=xlabel, ylabel=ylabel, title=title or "Representations of IID test windows")
     return _save(fig, path)
 
 

@@ -180,6 +180,39 @@ presets:
     evaluate:
       protocols: [iid, ood, ns50]
       n_episodes: 1
+  # The same comparison with better behaviour data (SAC for 30,000 transitions per task, so that the data holds
+  # running gaits whose dynamics depend on gravity) and twice the training budget: about 1.5 hours of the CPU.
+  compare-long:
+    env: DoraCheetahGravity-v0
+    seeds: [0, 1, 2]
+    methods:
+      dora: {}
+      dora-nodebias: {}
+      escp: {}
+      focal: {}
+      corro:
+        policy_kwargs:
+          context_encoder_kwargs:
+            cvae_epochs: 5
+      cql: {}
+      oracle: {}
+    collect:
+      transitions: 30000
+      sac:
+        learning_starts: 2000
+        batch_size: 128
+        policy_kwargs:
+          net_arch: [64, 64]
+    dora:
+      n_timesteps: 20000
+      encoder_steps: 5000
+      batch_size: 128
+      cql_n_actions: 4
+      policy_kwargs:
+        net_arch: [64, 64]
+    evaluate:
+      protocols: [iid, ood, ns50]
+      n_episodes: 1
   # The paper's protocol: its budgets (zoo_configs/sac.yml and the entries above) and five seeds.
   paper:
     seeds: [0, 1, 2, 3, 4]
