@@ -99,9 +99,17 @@ def _cmd_run(args: argparse.Namespace) -> int:
     if args.command == "run":
         pipeline.collect_stage(out, settings, n_jobs=args.n_jobs, progress_bar=progress)
     runs = [(method, seed) for method in settings["methods"] for seed in settings["seeds"]]
+    checkpoint = {
+        key: value
+        for key, value in (
+            ("every_steps", getattr(args, "checkpoint_every_steps", None)),
+            ("every_minutes", getattr(args, "checkpoint_every_minutes", None)),
+        )
+        if value is not None
+    }
     if args.command in ("run", "train"):
         for method, seed in runs:
-            path = pipeline.train_stage(out, settings, method, seed, progress_bar=progress)
+            path = pipeline.train_stage(out, settings, method, seed, progress_bar=progress, checkpoint=checkpoint)
             print(f"model: {path.resolve()}")
     if args.command in ("run", "evaluate"):
         for method, seed in runs:
@@ -160,6 +168,13 @@ def build_parser() -> argparse.ArgumentParser:
         stage.add_argument("--no-progress", action="store_true", help="no progress bars")
         if name == "run":
             stage.add_argument("--n-jobs", type=int, default=2, help="tasks collected in parallel processes")
+        if name in ("run", "train"):
+            stage.add_argument(
+                "--checkpoint-every-steps", type=int, default=None, help="gradient steps between two checkpoints"
+            )
+            stage.add_argument(
+                "--checkpoint-every-minutes", type=float, default=None, help="minutes between two checkpoints"
+            )
         stage.set_defaults(func=_cmd_run)
     return parser
 
@@ -176,9 +191,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (DatasetError, ValueError) as error:
         print(f"sb3-dora {args.command}: error: {error}", file=sys.stderr)
         return 1
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as interrupt:
+        if str(interrupt):  # a training's TrainingInterrupted: where its checkpoint is
+            print(f"sb3-dora {args.command}: {interrupt}", file=sys.stderr)
         print(
-            f"sb3-dora {args.command}: interrupted; finished tasks are kept, run the same command to go on.",
+            f"sb3-dora {args.command}: interrupted; finished datasets, models and evaluations are kept and an "
+            "unfinished training goes on from its checkpoint: run the same command to go on.",
             file=sys.stderr,
         )
         return 130

@@ -5,6 +5,7 @@ A run lives in one folder::
     DIR/run.json                          the resolved settings (a second run with other settings is refused)
     DIR/data/task_XX/                     the offline datasets (``sb3-dora collect``)
     DIR/models/METHOD/seed_S.zip          one trained model per method and seed (SB3 zip: ``DORA.load``)
+    DIR/models/METHOD/seed_S.checkpoint.zip  an unfinished training's checkpoint (and ``.checkpoint.prev.zip``)
     DIR/logs/METHOD/seed_S/               training losses: progress.csv, and TensorBoard events if installed
     DIR/eval/METHOD/seed_S_episodes.csv   one row per evaluation episode
     DIR/eval/METHOD/seed_S_trace.csv      z at every evaluation step (the figures' and diagnostics' input)
@@ -38,9 +39,13 @@ import yaml
 from stable_baselines3.common.logger import configure
 
 from sb3_dora.atomic import written_atomically
+from sb3_dora.checkpoint import CHECKPOINT_EVERY_MINUTES, CHECKPOINT_EVERY_STEPS
 from sb3_dora.config import default_config_path, load_hyperparams
 
 RUN_FILE = "run.json"
+#: Checkpoint frequency of the trainings (a preset's ``checkpoint:`` and the command line replace it; not part
+#: of a run's identity: changing it never refuses a run folder).
+DEFAULT_CHECKPOINT = {"every_steps": CHECKPOINT_EVERY_STEPS, "every_minutes": CHECKPOINT_EVERY_MINUTES}
 #: SB3 logger outputs of the training stage: TensorBoard's only where it is installed (it is not a dependency).
 LOG_FORMATS = ["csv", "tensorboard"] if importlib.util.find_spec("tensorboard") else ["csv"]
 
@@ -142,7 +147,8 @@ def resolve_settings(
     :param seeds: training seeds, default the preset's
     :param config: a dora.yml, default the packaged one
     :param methods: names of the config's method registry, default the preset's ``methods`` (or ``dora``)
-    :return: ``env_id``, ``preset``, ``seeds``, ``methods`` (name -> registry entries), ``collect`` (tasks,
+    :return: ``env_id``, ``preset``, ``seeds``, ``methods`` (name -> registry entries), ``checkpoint``
+        (``every_steps``, ``every_minutes`` of the trainings' checkpoints), ``collect`` (tasks,
         transitions, sac), ``dora`` (constructor arguments shared by the methods), ``n_timesteps`` (CQL steps),
         ``evaluate`` (protocols, n_episodes)
     :raises ValueError: for an unknown preset or method, a preset without env and no env given, or unknown keys
@@ -152,11 +158,14 @@ def resolve_settings(
     if preset not in presets:
         raise ValueError(f"Unknown preset {preset!r}: {config_path} defines {', '.join(presets) or 'none'}.")
     chosen = copy.deepcopy(presets[preset])
-    unknown = sorted(set(chosen) - {"env", "seeds", "methods", "collect", "dora", "evaluate"})
+    keys = {"env", "seeds", "methods", "collect", "dora", "evaluate", "checkpoint"}
+    unknown = sorted(set(chosen) - keys)
     if unknown:
-        raise ValueError(
-            f"Preset {preset!r} has unknown keys {unknown}: use env, seeds, methods, collect, dora, evaluate."
-        )
+        raise ValueError(f"Preset {preset!r} has unknown keys {unknown}: use {', '.join(sorted(keys))}.")
+    checkpoint = {**DEFAULT_CHECKPOINT, **(chosen.get("checkpoint") or {})}
+    unknown = sorted(set(checkpoint) - set(DEFAULT_CHECKPOINT))
+    if unknown:
+        raise ValueError(f"Preset {preset!r}: unknown checkpoint keys {unknown}; use every_steps, every_minutes.")
     env_id = env_id or chosen.get("env")
     if env_id is None:
         raise ValueError(f"Preset {preset!r} names no env: pass --env, e.g. --env DoraCheetahGravity-v0.")
@@ -183,6 +192,7 @@ def resolve_settings(
         "preset": preset,
         "seeds": seeds,
         "methods": resolved,
+        "checkpoint": checkpoint,
         "collect": collect,
         "dora": dora,
         "n_timesteps": n_timesteps,
@@ -208,8 +218,9 @@ def prepare_run(out: str | os.PathLike, settings: dict[str, Any]) -> Path:
     if run_file.is_file():
         previous = json.loads(run_file.read_text())
         previous.setdefault("methods", {})
-        shared = {k: v for k, v in mine.items() if k not in ("seeds", "methods")}
-        theirs = {k: v for k, v in previous.items() if k not in ("seeds", "methods")}
+        free = ("seeds", "methods", "checkpoint")  # may differ between runs of one folder
+        shared = {k: v for k, v in mine.items() if k not in free}
+        theirs = {k: v for k, v in previous.items() if k not in free}
         changed = sorted(k for k in set(shared) | set(theirs) if shared.get(k) != theirs.get(k))
         changed += [f"method {m}" for m in methods if m in previous["methods"] and previous["methods"][m] != methods[m]]
         if changed:
@@ -264,13 +275,32 @@ def log_path(out: Path, method: str, seed: int) -> Path:
     return out / "logs" / method / f"seed_{seed}"
 
 
-def train_stage(out: Path, settings: dict[str, Any], method: str, seed: int, progress_bar: bool = True) -> Path:
+def checkpoint_path(out: Path, method: str, seed: int) -> Path:
+    """:return: where an unfinished training of one method and seed keeps its checkpoint (and ``.prev``)."""
+    return out / "models" / method / f"seed_{seed}.checkpoint.zip"
+
+
+def train_stage(
+    out: Path,
+    settings: dict[str, Any],
+    method: str,
+    seed: int,
+    progress_bar: bool = True,
+    checkpoint: dict[str, Any] | None = None,
+) -> Path:
     """Stage 2: train one method with one seed on ``out/data`` (skipped when that model exists).
 
+    The training writes a checkpoint every ``checkpoint["every_steps"]`` gradient steps or
+    ``checkpoint["every_minutes"]`` (default the settings', else :mod:`sb3_dora.checkpoint`'s), at the end of the
+    encoder stage and on Ctrl-C or SIGTERM; an unfinished training goes on from its last good checkpoint, and its
+    logs from where that checkpoint had them. The finished model replaces the checkpoints.
+
+    :param checkpoint: ``every_steps`` and ``every_minutes``, overriding the settings' (None for none)
     :return: the model's path
     :raises ValueError: if the data has not been collected, or the run has no such method
     """
     from sb3_dora import DORA
+    from sb3_dora.checkpoint import load_latest, previous_path, report, resumed_logger
 
     path = model_path(out, method, seed)
     if path.is_file():
@@ -278,11 +308,23 @@ def train_stage(out: Path, settings: dict[str, Any], method: str, seed: int, pro
     kwargs = method_settings(settings, method)
     if not (out / "data").is_dir():
         raise ValueError(f"No data in {out / 'data'}: run `sb3-dora run --out {out}` (or its collect stage) first.")
-    model = DORA(dataset=out / "data", seed=seed, **kwargs)
-    model.set_logger(configure(str(log_path(out, method, seed)), LOG_FORMATS))
-    model.learn(settings["n_timesteps"], progress_bar=progress_bar)
+    every = {**DEFAULT_CHECKPOINT, **(settings.get("checkpoint") or {}), **(checkpoint or {})}
+    ckpt = checkpoint_path(out, method, seed)
+    device = kwargs.get("device", "auto")
+    model, notes = load_latest(ckpt, lambda p: DORA.load(p, device=device, dataset=out / "data"))
+    report(notes)
+    if model is None:
+        model = DORA(dataset=out / "data", seed=seed, **kwargs)
+        model.set_logger(configure(str(log_path(out, method, seed)), LOG_FORMATS))
+    else:
+        model.set_logger(resumed_logger(log_path(out, method, seed), model._n_dumps, LOG_FORMATS))
+    model.checkpoint_every_steps, model.checkpoint_every_minutes = every["every_steps"], every["every_minutes"]
+    remaining = settings["n_timesteps"] - model.num_timesteps
+    model.learn(max(remaining, 0), reset_num_timesteps=False, progress_bar=progress_bar, checkpoint_path=ckpt)
     with written_atomically(path) as tmp:
         model.save(tmp)
+    ckpt.unlink(missing_ok=True)
+    previous_path(ckpt).unlink(missing_ok=True)
     return path
 
 
@@ -557,8 +599,10 @@ def run(
     config: str | os.PathLike | None = None,
     progress_bar: bool = True,
     methods: Sequence[str] | None = None,
+    checkpoint: dict[str, Any] | None = None,
 ) -> Path:
-    """Collect, train, evaluate and report, reusing whatever stage an earlier run finished.
+    """Collect, train, evaluate and report, reusing whatever stage an earlier run finished (an unfinished
+    training goes on from its checkpoint).
 
     :param out: the run folder
     :param preset: a preset of the config
@@ -568,6 +612,7 @@ def run(
     :param config: a dora.yml, default the packaged one
     :param progress_bar: progress bars for the long stages
     :param methods: methods of the config's registry, default the preset's
+    :param checkpoint: ``every_steps`` / ``every_minutes`` of the trainings' checkpoints, default the preset's
     :return: the report's path
     """
     settings = resolve_settings(env_id, preset, seeds, config, methods)
@@ -575,7 +620,7 @@ def run(
     collect_stage(out, settings, n_jobs=n_jobs, progress_bar=progress_bar)
     for method in settings["methods"]:
         for seed in settings["seeds"]:
-            train_stage(out, settings, method, seed, progress_bar=progress_bar)
+            train_stage(out, settings, method, seed, progress_bar=progress_bar, checkpoint=checkpoint)
     for method in settings["methods"]:
         for seed in settings["seeds"]:
             evaluate_stage(out, settings, method, seed, progress_bar=progress_bar)

@@ -21,9 +21,12 @@ Contextual CQL follows SPEC 5 (the hyperparameters of OfflineRL-Kit's CQL) and r
 
 from __future__ import annotations
 
+import io
 import math
 import os
 import time
+from collections.abc import Iterable
+from contextlib import nullcontext
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
@@ -36,6 +39,7 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback
 from stable_baselines3.common.utils import configure_logger, polyak_update
 from tqdm.auto import tqdm
 
+from sb3_dora.checkpoint import CHECKPOINT_EVERY_MINUTES, CHECKPOINT_EVERY_STEPS, Checkpointer
 from sb3_dora.data.dataset import MultiTaskDataset
 from sb3_dora.dora.policies import DoraPolicy, DoraState
 from sb3_dora.encoders.base import resolve_encoder_class
@@ -109,6 +113,10 @@ class DORA(BaseAlgorithm):
     :param authors_cql_logsumexp: the authors' code variant (off by default), inherited from a bug of
         OfflineRL-Kit as they ran it: the CQL logsumexp runs over the 3 kinds of sampled action (random, pi(s),
         pi(s')) for each sample index, then averages, instead of over all ``3 * cql_n_actions`` actions
+    :param checkpoint_every_steps: with ``learn(checkpoint_path=...)``, gradient steps between two checkpoints
+        (None: none by count)
+    :param checkpoint_every_minutes: with ``learn(checkpoint_path=...)``, minutes between two checkpoints
+        (None: none by time)
     :param observe_task: train and act on observations with the true task parameter ``u`` appended (the
         ``oracle`` reference row, with ``latent_dim=0`` and :class:`~sb3_dora.encoders.NoContextEncoder`): the
         dataset's observations get their task's ``u``, and evaluation makes its envs with ``observe_task=True``
@@ -153,6 +161,8 @@ class DORA(BaseAlgorithm):
         authors_growing_buffer: bool = False,
         authors_cql_logsumexp: bool = False,
         observe_task: bool = False,
+        checkpoint_every_steps: int | None = CHECKPOINT_EVERY_STEPS,
+        checkpoint_every_minutes: float | None = CHECKPOINT_EVERY_MINUTES,
         policy_kwargs: dict[str, Any] | None = None,
         tensorboard_log: str | None = None,
         verbose: int = 0,
@@ -195,7 +205,17 @@ class DORA(BaseAlgorithm):
         self.authors_growing_buffer = bool(authors_growing_buffer)
         self.authors_cql_logsumexp = bool(authors_cql_logsumexp)
         self.observe_task = bool(observe_task)
+        self.checkpoint_every_steps = checkpoint_every_steps
+        self.checkpoint_every_minutes = checkpoint_every_minutes
         self.encoder_trained = False
+        self.encoder_steps_done = 0
+        # Training state that a save carries (see save): the logged sums since the last dump, the dumps made,
+        # and, in a loaded model only, the random states and the encoder stage's buffers to restore.
+        self._log_sums: dict[str, th.Tensor] = {}
+        self._log_count = 0
+        self._n_dumps = 0
+        self._random_state: dict[str, Any] | None = None
+        self._encoder_state: dict[str, Any] | None = None
         self.dataset: MultiTaskDataset | None = None
         self._labels: dict[str, th.Tensor] | None = None
         if not _init_setup_model:
@@ -256,6 +276,8 @@ class DORA(BaseAlgorithm):
             latent_dim=self.latent_dim,
             **policy_kwargs,
         ).to(self.device)
+        if self.encoder_trained:  # a loaded model: its encoder stays frozen
+            self.policy.context_encoder.requires_grad_(False)
         encoder_parameters = list(self.policy.context_encoder.parameters())
         # An encoder without parameters (no context) has nothing to optimise.
         self.encoder_optimizer = th.optim.Adam(encoder_parameters, lr=self.encoder_lr) if encoder_parameters else None
@@ -315,8 +337,14 @@ class DORA(BaseAlgorithm):
         tb_log_name: str = "DORA",
         reset_num_timesteps: bool = True,
         progress_bar: bool = False,
+        checkpoint_path: str | os.PathLike | None = None,
     ) -> SelfDORA:
         """Train the encoder (once, ``encoder_steps``), freeze it, label the data, then run CQL.
+
+        A model loaded from a checkpoint (or any saved model) goes on exactly where it was saved: an unfinished
+        encoder stage resumes at its step, and ``learn(remaining, reset_num_timesteps=False)`` runs the CQL
+        steps that remain (SB3's convention: ``total_timesteps`` more steps), with the random states, optimizers
+        and logged sums as they were; on CPU the result equals an uninterrupted training's bit for bit.
 
         :param total_timesteps: CQL gradient steps (``num_timesteps`` counts them)
         :param callback: SB3 callback(s), called after every CQL gradient step
@@ -324,44 +352,65 @@ class DORA(BaseAlgorithm):
         :param tb_log_name: the TensorBoard run's name
         :param reset_num_timesteps: start the step count at zero
         :param progress_bar: show progress bars for both stages
+        :param checkpoint_path: write checkpoints of both stages to this ``.zip`` every
+            ``checkpoint_every_steps`` gradient steps or ``checkpoint_every_minutes``, at the end of the encoder
+            stage, and on Ctrl-C or SIGTERM, which then stop the training (:mod:`sb3_dora.checkpoint`)
         :return: the trained model
-        :raises ValueError: without a dataset; FloatingPointError when a loss becomes NaN or infinite
+        :raises ValueError: without a dataset; FloatingPointError when a loss becomes NaN or infinite;
+            :class:`~sb3_dora.checkpoint.TrainingInterrupted` after Ctrl-C or SIGTERM with a checkpoint path
         """
         if self.dataset is None:
             raise ValueError("No dataset: pass dataset= to DORA(...) or call model.set_dataset(path) first.")
         total_timesteps, callback = self._setup_offline_learn(
             total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar
         )
-        callback.on_training_start(locals(), globals())
-        if not self.encoder_trained:
-            self.train_encoder(self.encoder_steps, log_interval=log_interval, progress_bar=progress_bar)
-        if self._labels is None:
-            self._labels = self._label_transitions()
-        sums: dict[str, th.Tensor] = {}
-        steps_since_dump = 0
-        while self.num_timesteps < total_timesteps:
-            logs = self._cql_step(self._labels)
-            self.num_timesteps += 1
-            self._n_updates += 1
-            for key, value in logs.items():
-                sums[key] = sums.get(key, 0.0) + value
-            steps_since_dump += 1
-            callback.update_locals(locals())
-            if not callback.on_step():
-                break
-            if log_interval > 0 and self.num_timesteps % log_interval == 0:
-                self._dump(sums, steps_since_dump, "train")
-                sums, steps_since_dump = {}, 0
-        if steps_since_dump:
-            self._dump(sums, steps_since_dump, "train")
+        self._restore_random_state()
+        checkpointer = self._checkpointer(checkpoint_path)
+        with checkpointer if checkpointer is not None else nullcontext():
+            callback.on_training_start(locals(), globals())
+            if not self.encoder_trained:
+                self.train_encoder(
+                    self.encoder_steps, log_interval=log_interval, progress_bar=progress_bar, _checkpointer=checkpointer
+                )
+                if checkpointer is not None:
+                    checkpointer.write()  # the encoder stage's result, kept on its own
+            if self._labels is None:
+                self._labels = self._label_transitions()
+            while self.num_timesteps < total_timesteps:
+                logs = self._cql_step(self._labels)
+                self.num_timesteps += 1
+                self._n_updates += 1
+                self._accumulate(logs)
+                callback.update_locals(locals())
+                if not callback.on_step():
+                    break
+                if log_interval > 0 and self.num_timesteps % log_interval == 0:
+                    self._dump("train")
+                if checkpointer is not None:
+                    checkpointer.after_step(f"CQL step {self.num_timesteps}")
+            if self._log_count:
+                self._dump("train")
         callback.on_training_end()
         return self
 
-    def _dump(self, sums: dict[str, th.Tensor], n: int, prefix: str, step: int | None = None) -> None:
-        for key, total in sums.items():
-            self.logger.record(f"{prefix}/{key}", float(total) / n)
+    def _checkpointer(self, path: str | os.PathLike | None) -> Checkpointer | None:
+        if path is None:
+            return None
+        return Checkpointer(path, self.save, self.checkpoint_every_steps, self.checkpoint_every_minutes)
+
+    def _accumulate(self, logs: dict[str, th.Tensor]) -> None:
+        """Add one step's logs to the sums of the next dump (kept in the model, so a checkpoint carries them)."""
+        for key, value in logs.items():
+            self._log_sums[key] = self._log_sums.get(key, 0.0) + value
+        self._log_count += 1
+
+    def _dump(self, prefix: str, step: int | None = None) -> None:
+        for key, total in self._log_sums.items():
+            self.logger.record(f"{prefix}/{key}", float(total) / self._log_count)
         self.logger.record(f"{prefix}/n_updates", self._n_updates if prefix == "train" else step)
         self.logger.dump(step=self.num_timesteps if step is None else step)
+        self._log_sums, self._log_count = {}, 0
+        self._n_dumps += 1
 
     @staticmethod
     def _check_finite(logs: dict[str, th.Tensor], stage: str, step: int) -> None:
@@ -372,13 +421,20 @@ class DORA(BaseAlgorithm):
                 f"{stage} step {step}: the loss became non-finite ({bad}); lower the learning rate or check the data."
             )
 
-    def train_encoder(self, steps: int, log_interval: int = 1000, progress_bar: bool = False) -> None:
-        """Stage 1: train the context encoder with its representation loss, then freeze it.
+    def train_encoder(
+        self,
+        steps: int,
+        log_interval: int = 1000,
+        progress_bar: bool = False,
+        _checkpointer: Checkpointer | None = None,
+    ) -> None:
+        """Stage 1: train the context encoder with its representation loss up to ``steps`` steps, then freeze it.
 
         The encoder's :meth:`~sb3_dora.encoders.ContextEncoder.setup_data` runs first (CORRO fits its generative
-        model there); an encoder that is not ``trainable`` (no context) runs no step.
+        model there); an encoder that is not ``trainable`` (no context) runs no step. A model saved during this
+        stage goes on from ``encoder_steps_done`` with the encoder's training state as it was.
 
-        :param steps: gradient steps
+        :param steps: the stage's gradient steps in all (``encoder_steps_done`` of them may be done already)
         :param log_interval: steps between two dumps of the encoder losses (``encoder/...``)
         :param progress_bar: show a progress bar
         """
@@ -387,16 +443,20 @@ class DORA(BaseAlgorithm):
             raise ValueError("No dataset: pass dataset= to DORA(...) or call model.set_dataset(path) first.")
         if not hasattr(self, "_logger"):  # called on its own, outside learn
             self._logger = configure_logger(self.verbose, self.tensorboard_log, "DORA", True)
+        self._restore_random_state()
         encoder = self.policy.context_encoder
         if not encoder.trainable:
             steps = 0
         encoder.train(True)
-        if steps > 0:
-            encoder.setup_data(dataset)
         encoder.setup_tasks(dataset.n_tasks)
-        sums: dict[str, th.Tensor] = {}
-        n = 0
-        for step in tqdm(range(1, steps + 1), desc="encoder", unit="step", disable=not progress_bar):
+        if self._encoder_state is not None:  # resuming the stage: its buffers (and CORRO's CVAE) as they were
+            encoder.load_training_state(self._encoder_state)
+            self._encoder_state = None
+        elif self.encoder_steps_done < steps:
+            encoder.setup_data(dataset)
+        first = self.encoder_steps_done + 1
+        bar = tqdm(total=steps, initial=first - 1, desc="encoder", unit="step", disable=not progress_bar)
+        for step in range(first, steps + 1):
             buffer_size = AUTHORS_BUFFER_START + step if self.authors_growing_buffer else None
             windows, task_ids = dataset.sample_windows(self.encoder_batch_size, self._rng, buffer_size=buffer_size)
             loss, logs = encoder.representation_loss(
@@ -408,16 +468,84 @@ class DORA(BaseAlgorithm):
             if self.encoder_max_grad_norm is not None:
                 th.nn.utils.clip_grad_norm_(encoder.parameters(), self.encoder_max_grad_norm)
             self.encoder_optimizer.step()
-            for key, value in logs.items():
-                sums[key] = sums.get(key, 0.0) + value
-            n += 1
+            self.encoder_steps_done = step
+            self._accumulate(logs)
+            bar.update(1)
             if (log_interval > 0 and step % log_interval == 0) or step == steps:
-                self._dump(sums, n, "encoder", step=step)
-                sums, n = {}, 0
+                self._dump("encoder", step=step)
+            if _checkpointer is not None and step < steps:
+                _checkpointer.after_step(f"encoder step {step}")
+        bar.close()
         encoder.train(False)
         encoder.requires_grad_(False)
         self.encoder_trained = True
         self._labels = None
+
+    # ------------------------------------------------------------------------------------- training state
+
+    def save(
+        self,
+        path: str | os.PathLike | io.BufferedIOBase,
+        exclude: Iterable[str] | None = None,
+        include: Iterable[str] | None = None,
+    ) -> None:
+        """Save the model as an SB3 zip, with the state that lets a loaded copy train on exactly as this one would
+        (random states, the encoder stage's buffers while it runs, the logged sums): every save is a checkpoint.
+
+        :param path: the file (or buffer) to write
+        :param exclude: attributes not to save
+        :param include: attributes to save although excluded by default
+        """
+        self._random_state = {
+            "numpy": self._rng.bit_generator.state,
+            "torch": th.get_rng_state(),
+            "cuda": th.cuda.get_rng_state_all() if th.cuda.is_available() else None,
+        }
+        if not self.encoder_trained and self.encoder_steps_done > 0:
+            self._encoder_state = self.policy.context_encoder.training_state()
+        try:
+            super().save(path, exclude, include)
+        finally:  # the live model keeps its own state; only a loaded copy restores these
+            self._random_state = self._encoder_state = None
+
+    def _restore_random_state(self) -> None:
+        """Put back the random states a loaded model was saved with (once, when it starts training again)."""
+        state, self._random_state = self._random_state, None
+        if state is None:
+            return
+        self._rng.bit_generator.state = state["numpy"]
+        th.set_rng_state(state["torch"])
+        if state["cuda"] is not None and th.cuda.is_available():
+            th.cuda.set_rng_state_all(state["cuda"])
+
+    @classmethod
+    def load(  # type: ignore[override]
+        cls: type[SelfDORA],
+        path: str | os.PathLike | io.BufferedIOBase,
+        env: GymEnv | None = None,
+        device: th.device | str = "auto",
+        custom_objects: dict[str, Any] | None = None,
+        print_system_info: bool = False,
+        force_reset: bool = True,
+        **kwargs: Any,
+    ) -> SelfDORA:
+        """Load a saved model or checkpoint (no dataset needed to predict).
+
+        :param path: the SB3 zip
+        :param env: optional env (its spaces must match)
+        :param device: where to load it
+        :param custom_objects: SB3's replacements of saved objects
+        :param print_system_info: print the system the model was saved on
+        :param force_reset: SB3's env reset flag
+        :param kwargs: attributes to replace; ``dataset=`` attaches the offline data (as rl-zoo3's
+            ``--trained-agent`` passes its config)
+        :return: the model
+        """
+        dataset = kwargs.pop("dataset", None)
+        model = super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)
+        if dataset is not None:
+            model.set_dataset(dataset)
+        return model
 
     @th.no_grad()
     def _label_transitions(self) -> dict[str, th.Tensor]:

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from typing import TYPE_CHECKING, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 import torch as th
@@ -53,6 +53,25 @@ class ContextEncoder(nn.Module, ABC):
 
         :param dataset: the training data
         """
+
+    def training_state(self) -> dict[str, Any]:
+        """What the encoder stage needs besides the parameters to go on exactly after a checkpoint: by default
+        every buffer (persistent or not, e.g. the moving-average task means). A subclass with more training-only
+        state (CORRO's CVAE) adds it.
+
+        :return: a picklable mapping
+        """
+        return {"buffers": {name: buffer.detach().clone() for name, buffer in self.named_buffers()}}
+
+    def load_training_state(self, state: dict[str, Any]) -> None:
+        """Restore what :meth:`training_state` returned (after :meth:`setup_tasks`).
+
+        :param state: the mapping
+        """
+        for name, value in state["buffers"].items():
+            module_name, _, buffer_name = name.rpartition(".")
+            module = self.get_submodule(module_name) if module_name else self
+            setattr(module, buffer_name, value.to(next(iter(self.buffers()), value).device))
 
     def setup_tasks(self, n_tasks: int) -> None:
         """Prepare per-task training state (called once before the encoder is trained).

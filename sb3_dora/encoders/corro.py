@@ -27,7 +27,7 @@ aggregator (CORRO's own option) is used.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch as th
@@ -182,6 +182,23 @@ class CorroEncoder(ContextEncoder):
             self.cvae_loss = float(total) / batches
         self.cvae.train(False)
         self.cvae.requires_grad_(False)
+
+    def training_state(self) -> dict[str, Any]:
+        """The fitted CVAE and the state statistics, besides the buffers (for a checkpoint of the encoder stage)."""
+        return {
+            **super().training_state(),
+            "cvae": {k: v.detach().clone() for k, v in self.cvae.state_dict().items()},
+            "state_mean": self.state_mean,
+            "state_std": self.state_std,
+        }
+
+    def load_training_state(self, state: dict[str, Any]) -> None:
+        super().load_training_state(state)
+        device = next(self.parameters()).device
+        self.cvae.load_state_dict(state["cvae"])
+        self.cvae.to(device).train(False)
+        self.cvae.requires_grad_(False)
+        self.state_mean, self.state_std = state["state_mean"].to(device), state["state_std"].to(device)
 
     def _standardise(self, states: th.Tensor) -> th.Tensor:
         return (states - self.state_mean) / self.state_std

@@ -1,0 +1,207 @@
+"""Checkpoints of a training: written every N gradient steps or M minutes and on Ctrl-C / SIGTERM, found again
+on resume, never replaced by a partial one.
+
+A checkpoint is the model's own SB3 zip (``DORA.save``), which carries the training state besides the weights
+and optimizers: the numpy and torch random states, the step counters of both stages, the encoder stage's
+training buffers while it runs (task means; CORRO's CVAE) and the logger's partial sums and position. So
+``DORA.load(checkpoint).learn(remaining, reset_num_timesteps=False)`` goes on exactly where the training stopped.
+
+Two files are kept, ``NAME.zip`` and ``NAME.prev.zip``: a new checkpoint is written under a temporary name,
+then the current one becomes the previous one, then the new one takes its place. Whatever the moment of a crash,
+one complete checkpoint remains; a damaged one is detected when it is loaded, and the previous one is used.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import sys
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from types import FrameType
+from typing import Any, TypeVar
+
+from stable_baselines3.common.logger import CSVOutputFormat, Logger, configure
+
+from sb3_dora.atomic import written_atomically
+
+#: Defaults: cheap against the training (see benchmarks/RESULTS.md, "Checkpoint cost").
+CHECKPOINT_EVERY_STEPS = 10_000
+CHECKPOINT_EVERY_MINUTES = 10.0
+
+Model = TypeVar("Model")
+
+
+class TrainingInterrupted(KeyboardInterrupt):
+    """Ctrl-C or SIGTERM stopped a training after it wrote a checkpoint (a KeyboardInterrupt, so that code that
+    stops on Ctrl-C stops on it too).
+
+    :param message: what was interrupted and how to go on
+    :param checkpoint: the checkpoint written
+    """
+
+    def __init__(self, message: str, checkpoint: Path) -> None:
+        super().__init__(message)
+        self.checkpoint = checkpoint
+
+
+def previous_path(path: Path) -> Path:
+    """:return: where the checkpoint before ``path`` is kept (``NAME.prev.zip``)."""
+    return path.with_name(f"{path.stem}.prev{path.suffix}")
+
+
+class Checkpointer:
+    """Decides when to write a training's checkpoint, writes it, and turns Ctrl-C and SIGTERM into a checkpoint.
+
+    Use it as a context manager around the training (it installs the signal handlers in the main thread) and call
+    :meth:`after_step` after every gradient step.
+
+    :param path: the checkpoint file (``.zip``)
+    :param every_steps: write every this many gradient steps (None: never by count)
+    :param every_minutes: write when this many minutes have passed since the last one (None: never by time)
+    :param save: writes the model to a path (``model.save``)
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike,
+        save: Callable[[Path], None],
+        every_steps: int | None = CHECKPOINT_EVERY_STEPS,
+        every_minutes: float | None = CHECKPOINT_EVERY_MINUTES,
+    ) -> None:
+        self.path = Path(path)
+        if self.path.suffix != ".zip":
+            raise ValueError(f"A checkpoint is an SB3 zip: give a path ending in .zip, got {self.path}.")
+        for name, value in (("every_steps", every_steps), ("every_minutes", every_minutes)):
+            if value is not None and not value > 0:
+                raise ValueError(f"checkpoint {name} must be positive or None, got {value!r}.")
+        self.save = save
+        self.every_steps = every_steps
+        self.every_minutes = every_minutes
+        self.signal_name: str | None = None
+        self._steps = 0
+        self._last_time = time.monotonic()
+        self._previous_handlers: dict[int, Any] = {}
+
+    def _request_stop(self, signum: int, frame: FrameType | None) -> None:
+        self.signal_name = signal.Signals(signum).name
+
+    def __enter__(self) -> Checkpointer:
+        if threading.current_thread() is threading.main_thread():
+            for signum in (signal.SIGINT, signal.SIGTERM):
+                self._previous_handlers[signum] = signal.signal(signum, self._request_stop)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for signum, handler in self._previous_handlers.items():
+            signal.signal(signum, handler)
+        self._previous_handlers.clear()
+
+    def write(self) -> Path:
+        """Write a checkpoint now: the new one under a temporary name, then the rotation current -> previous.
+
+        :return: the checkpoint's path
+        """
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = self.path.with_name(f".{self.path.stem}.new{self.path.suffix}")
+        try:
+            self.save(tmp)
+            if self.path.is_file():
+                os.replace(self.path, previous_path(self.path))
+            os.replace(tmp, self.path)
+        finally:
+            tmp.unlink(missing_ok=True)
+        self._steps = 0
+        self._last_time = time.monotonic()
+        return self.path
+
+    def after_step(self, where: str) -> None:
+        """Write a checkpoint if one is due, and stop the training if a signal asked for it.
+
+        :param where: the step just finished, for the message (``"CQL step 1200"``)
+        :raises TrainingInterrupted: after writing the checkpoint, when Ctrl-C or SIGTERM was received
+        """
+        self._steps += 1
+        due = (self.every_steps is not None and self._steps >= self.every_steps) or (
+            self.every_minutes is not None and time.monotonic() - self._last_time >= 60.0 * self.every_minutes
+        )
+        if self.signal_name is not None:
+            path = self.write()
+            raise TrainingInterrupted(
+                f"{self.signal_name} after {where}: checkpoint written to {path}; run the same command again (or "
+                f"DORA.load('{path}') and learn on with reset_num_timesteps=False) to go on from there.",
+                path,
+            )
+        if due:
+            self.write()
+
+
+def load_latest(path: str | os.PathLike, load: Callable[[Path], Model]) -> tuple[Model | None, list[str]]:
+    """The most recent checkpoint that loads: ``NAME.zip``, else ``NAME.prev.zip``, else none.
+
+    :param path: the checkpoint file
+    :param load: loads a model from a path (``DORA.load``)
+    :return: the model (None when there is no usable checkpoint) and what was found, one line per file tried
+    """
+    notes = []
+    for candidate in (Path(path), previous_path(Path(path))):
+        if not candidate.is_file():
+            continue
+        try:
+            model = load(candidate)
+        except Exception as error:  # a truncated or corrupt zip fails in zipfile, torch or pickle: any of them
+            notes.append(f"checkpoint {candidate} is damaged and was skipped ({type(error).__name__}: {error})")
+            continue
+        notes.append(f"resuming from checkpoint {candidate}")
+        return model, notes
+    if notes:
+        notes.append("no usable checkpoint: training starts from the beginning")
+    return None, notes
+
+
+def report(notes: list[str]) -> None:
+    """Print what :func:`load_latest` found, on stderr."""
+    for note in notes:
+        print(note, file=sys.stderr)
+
+
+class ResumedCSVOutputFormat(CSVOutputFormat):
+    """SB3's CSV log, continued: an existing ``progress.csv`` keeps its header and rows, new rows are appended.
+
+    :param filename: the CSV file
+    """
+
+    def __init__(self, filename: str | os.PathLike) -> None:
+        path = Path(filename)
+        if not path.is_file() or path.stat().st_size == 0:
+            super().__init__(str(path))
+            return
+        self.file = open(path, "r+")  # noqa: SIM115  (SB3's writer keeps the file open until close())
+        header = self.file.readline().rstrip("\n")
+        self.keys = header.split(",") if header else []
+        self.separator = ","
+        self.quotechar = '"'
+        self.file.seek(0, os.SEEK_END)
+
+
+def resumed_logger(folder: str | os.PathLike, rows: int, formats: list[str]) -> Logger:
+    """An SB3 logger that goes on with a training's logs from a checkpoint: ``progress.csv`` is cut back to the
+    ``rows`` rows the checkpoint had written (later ones belong to the steps that will run again), then appended.
+
+    :param folder: the log folder
+    :param rows: rows of ``progress.csv`` to keep (the model's count of dumps)
+    :param formats: SB3 output formats (``"csv"``, ``"tensorboard"``, ...)
+    :return: the logger
+    """
+    folder = Path(folder)
+    csv = folder / "progress.csv"
+    if csv.is_file():
+        lines = csv.read_text().splitlines(keepends=True)
+        with written_atomically(csv) as tmp:
+            tmp.write_text("".join(lines[: 1 + rows]) if rows > 0 else "")
+    logger = configure(str(folder), [f for f in formats if f != "csv"])
+    if "csv" in formats:
+        logger.output_formats.append(ResumedCSVOutputFormat(csv))
+    return logger

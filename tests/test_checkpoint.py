@@ -1,0 +1,212 @@
+"""Checkpoints: a training interrupted anywhere and resumed ends with the same weights as one never interrupted."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch as th
+from conftest import TINY_DORA
+from stable_baselines3.common.callbacks import BaseCallback
+
+from sb3_dora import DORA, DoraEncoder
+from sb3_dora.checkpoint import Checkpointer, load_latest, previous_path, resumed_logger
+
+ENCODER_STEPS, CQL_STEPS = 24, 30
+#: Each encoder family: DORA's GRU, a transition MLP (FOCAL), CORRO (a CVAE fitted before the stage), none.
+FAMILIES = {
+    "dora": dict(policy_kwargs=dict(net_arch=[16])),
+    "focal": dict(latent_dim=4, policy_kwargs=dict(net_arch=[16], context_encoder_class="FocalEncoder")),
+    "corro": dict(
+        latent_dim=4,
+        policy_kwargs=dict(
+            net_arch=[16], context_encoder_class="CorroEncoder", context_encoder_kwargs=dict(cvae_epochs=1)
+        ),
+    ),
+    "cql": dict(latent_dim=0, policy_kwargs=dict(net_arch=[16], context_encoder_class="NoContextEncoder")),
+}
+
+
+def _model(data: Path, family: str = "dora") -> DORA:
+    kwargs = {**TINY_DORA, "encoder_steps": ENCODER_STEPS, "checkpoint_every_steps": 5, **FAMILIES[family]}
+    return DORA(dataset=data, **kwargs)
+
+
+def _weights(model: DORA) -> dict[str, th.Tensor]:
+    return {key: value.clone() for key, value in model.policy.state_dict().items()}
+
+
+def _assert_same(a: dict[str, th.Tensor], b: dict[str, th.Tensor]) -> None:
+    assert a.keys() == b.keys()
+    different = [key for key in a if not th.equal(a[key], b[key])]
+    assert not different, f"weights differ after resumption: {different}"
+
+
+class _Crash(BaseCallback):
+    def __init__(self, at: int) -> None:
+        super().__init__()
+        self.at = at
+
+    def _on_step(self) -> bool:
+        if self.num_timesteps == self.at:
+            raise RuntimeError("simulated crash")
+        return True
+
+
+def _resume(path: Path, data: Path) -> DORA:
+    model, notes = load_latest(path, lambda p: DORA.load(p, device="cpu", dataset=data))
+    assert model is not None and notes[-1].startswith("resuming from")
+    return model.learn(CQL_STEPS - model.num_timesteps, reset_num_timesteps=False, checkpoint_path=path)
+
+
+@pytest.mark.parametrize("family", sorted(FAMILIES))
+@pytest.mark.parametrize("stage", ["encoder", "cql"])
+def test_resume_after_a_crash_in_each_stage_is_exact(
+    family: str, stage: str, random_collected: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    if family == "cql" and stage == "encoder":
+        pytest.skip("no encoder stage without a context")
+    reference = _weights(_model(random_collected, family).learn(CQL_STEPS))
+    path = tmp_path / "ckpt.zip"
+    model = _model(random_collected, family)
+    if stage == "encoder":  # the 18th encoder step fails: the last checkpoint is at step 15
+        encoder_class = type(model.policy.context_encoder)
+        original, calls = encoder_class.representation_loss, []
+
+        def failing(self, windows, task_ids):
+            calls.append(1)
+            if len(calls) == 18:
+                raise RuntimeError("simulated crash")
+            return original(self, windows, task_ids)
+
+        monkeypatch.setattr(encoder_class, "representation_loss", failing)
+        with pytest.raises(RuntimeError, match="simulated crash"):
+            model.learn(CQL_STEPS, checkpoint_path=path)
+        monkeypatch.setattr(encoder_class, "representation_loss", original)
+    else:
+        with pytest.raises(RuntimeError, match="simulated crash"):
+            model.learn(CQL_STEPS, callback=_Crash(at=23), checkpoint_path=path)
+    saved = DORA.load(path, device="cpu")
+    if stage == "encoder":
+        assert not saved.encoder_trained and saved.encoder_steps_done == 15
+    else:
+        assert saved.encoder_trained and saved.num_timesteps == 20
+    _assert_same(_weights(_resume(path, random_collected)), reference)
+
+
+def test_truncated_checkpoint_falls_back_to_the_previous(random_collected: Path, tmp_path: Path) -> None:
+    path = tmp_path / "ckpt.zip"
+    model = _model(random_collected)
+    model.learn(12, checkpoint_path=path)  # checkpoints after the encoder stage, then at CQL steps 5 and 10
+    assert DORA.load(previous_path(path)).num_timesteps == 5
+    path.write_bytes(path.read_bytes()[:1000])
+    resumed, notes = load_latest(path, lambda p: DORA.load(p, device="cpu"))
+    assert resumed is not None and resumed.num_timesteps == 5
+    assert f"checkpoint {path} is damaged" in notes[0] and f"resuming from checkpoint {previous_path(path)}" in notes[1]
+    previous_path(path).write_bytes(b"not a zip")
+    resumed, notes = load_latest(path, lambda p: DORA.load(p, device="cpu"))
+    assert resumed is None and notes[-1] == "no usable checkpoint: training starts from the beginning"
+
+
+def test_checkpoint_arguments_are_checked(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="ending in .zip"):
+        Checkpointer(tmp_path / "ckpt.pt", save=lambda p: None)
+    with pytest.raises(ValueError, match="every_steps must be positive"):
+        Checkpointer(tmp_path / "ckpt.zip", save=lambda p: None, every_steps=0)
+
+
+def test_resumed_logger_keeps_the_checkpointed_rows(tmp_path: Path) -> None:
+    (tmp_path / "progress.csv").write_text("a,b\n1,2\n3,4\n5,6\n")
+    logger = resumed_logger(tmp_path, rows=2, formats=["csv"])
+    logger.record("a", 7)
+    logger.record("b", 8)
+    logger.dump(step=0)
+    logger.close()
+    assert (tmp_path / "progress.csv").read_text() == "a,b\n1,2\n3,4\n7,8\n"
+
+
+#: Trains the tiny DORA in a fresh process: "full" straight through, "interrupt" slowly (the parent sends
+#: SIGINT or SIGTERM once the marker file appears), "resume" from the checkpoint. Each saves its final weights.
+SCRIPT = """
+import sys, time
+import torch as th
+from pathlib import Path
+from stable_baselines3.common.callbacks import BaseCallback
+sys.path.insert(0, {tests!r})
+from conftest import TINY_DORA
+from sb3_dora import DORA
+from sb3_dora.checkpoint import TrainingInterrupted, load_latest
+
+mode, data, out = sys.argv[1], Path(sys.argv[2]), Path(sys.argv[3])
+th.set_num_threads(1)
+kwargs = {{**TINY_DORA, "encoder_steps": 24, "checkpoint_every_steps": None, "policy_kwargs": dict(net_arch=[16])}}
+
+class Slow(BaseCallback):
+    def _on_step(self):
+        if self.num_timesteps == 10:
+            (out / "marker").touch()
+        time.sleep(0.02)
+        return True
+
+if mode == "full":
+    model = DORA(dataset=data, **kwargs).learn(400)
+elif mode == "interrupt":
+    try:
+        DORA(dataset=data, **kwargs).learn(400, callback=Slow(), checkpoint_path=out / "ckpt.zip")
+    except TrainingInterrupted as interrupt:
+        print(interrupt)
+        sys.exit(130)
+    sys.exit(1)
+else:
+    model, _ = load_latest(out / "ckpt.zip", lambda p: DORA.load(p, device="cpu", dataset=data))
+    model.learn(400 - model.num_timesteps, reset_num_timesteps=False)
+th.save(model.policy.state_dict(), out / f"{{mode}}.pt")
+"""
+
+
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
+def test_a_real_signal_writes_a_checkpoint_and_resumption_is_exact(
+    signum: int, random_collected: Path, tmp_path: Path
+) -> None:
+    script = tmp_path / "train.py"
+    script.write_text(SCRIPT.format(tests=str(Path(__file__).parent)))
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+
+    def run(mode: str) -> subprocess.Popen:
+        return subprocess.Popen(
+            [sys.executable, str(script), mode, str(random_collected), str(tmp_path)],
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+
+    interrupted = run("interrupt")
+    deadline = time.monotonic() + 120
+    while not (tmp_path / "marker").exists():
+        assert interrupted.poll() is None and time.monotonic() < deadline, interrupted.communicate()
+        time.sleep(0.05)
+    interrupted.send_signal(signum)
+    out, err = interrupted.communicate(timeout=120)
+    assert interrupted.returncode == 130, err
+    assert f"{signal.Signals(signum).name} after CQL step" in out and "ckpt.zip" in out
+    stopped_at = DORA.load(tmp_path / "ckpt.zip").num_timesteps
+    assert 10 <= stopped_at < 400
+    for mode in ("resume", "full"):
+        process = run(mode)
+        assert process.wait(timeout=300) == 0, process.communicate()
+    _assert_same(th.load(tmp_path / "resume.pt"), th.load(tmp_path / "full.pt"))
+
+
+def test_a_saved_model_keeps_its_encoder_frozen(random_collected: Path, tmp_path: Path) -> None:
+    model = _model(random_collected).learn(2)
+    model.save(tmp_path / "m.zip")
+    loaded = DORA.load(tmp_path / "m.zip", device="cpu")
+    encoder = loaded.policy.context_encoder
+    assert isinstance(encoder, DoraEncoder) and not any(p.requires_grad for p in encoder.parameters())
+    assert loaded._random_state is not None and model._random_state is None
