@@ -10,6 +10,10 @@ DORA learns offline: the config's ``dataset`` (or ``--hyperparams dataset:"'DIR'
 ``sb3-dora collect``; rl-zoo3's env gives only the spaces and the evaluation env, and ``n_timesteps`` counts CQL
 gradient steps. ``--conf-file`` defaults to the packaged ``zoo_configs/dora.yml``; ``--preset NAME`` applies one
 of its presets' ``dora`` entries (e.g. ``quickstart``) before rl-zoo3 reads it.
+
+rl-zoo3's ``--save-freq N`` writes checkpoints (every DORA save carries its training state) and
+``--trained-agent logs/dora/ENV_1/rl_model_N_steps.zip -n REMAINING`` goes on from one exactly (rl-zoo3 counts
+the steps anew, so ``-n`` is the number of steps that remain).
 """
 
 from __future__ import annotations

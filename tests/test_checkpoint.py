@@ -114,7 +114,7 @@ def test_truncated_checkpoint_falls_back_to_the_previous(random_collected: Path,
 
 
 def test_checkpoint_arguments_are_checked(tmp_path: Path) -> None:
-    with pytest.raises(ValueError, match="ending in .zip"):
+    with pytest.raises(ValueError, match=r"ending in \.zip"):
         Checkpointer(tmp_path / "ckpt.pt", save=lambda p: None)
     with pytest.raises(ValueError, match="every_steps must be positive"):
         Checkpointer(tmp_path / "ckpt.zip", save=lambda p: None, every_steps=0)

@@ -32,3 +32,19 @@ def test_zoo_train_without_dataset_says_how_to_collect(tmp_path: Path) -> None:
         main(["train", "--env", ENV, "-n", "10", "-f", str(tmp_path)])
     with pytest.raises(SystemExit, match="Unknown preset 'huge'"):
         main(["train", "--env", ENV, "--preset", "huge", "-f", str(tmp_path)])
+
+
+def test_zoo_trained_agent_goes_on_from_a_checkpoint(random_collected: Path, tmp_path: Path) -> None:
+    import torch as th
+
+    params = [f"dataset:'{random_collected}'", "encoder_steps:20", "batch_size:32", "cql_n_actions:2"]
+    common = ["--env", ENV, "--preset", "quickstart", "--eval-freq", "-1", "--seed", "0", "--device", "cpu"]
+    full, parts = tmp_path / "full", tmp_path / "parts"
+    main(["train", *common, "-n", "10", "-f", str(full), "-params", *params])
+    main(["train", *common, "-n", "10", "-f", str(parts), "--save-freq", "4", "-params", *params])
+    checkpoint = parts / "dora" / f"{ENV}_1" / "rl_model_4_steps.zip"
+    # rl-zoo3 counts the steps anew: -n is what remains.
+    main(["train", *common, "-n", "6", "-f", str(parts), "--trained-agent", str(checkpoint), "-params", *params])
+    resumed = DORA.load(parts / "dora" / f"{ENV}_2" / f"{ENV}.zip").policy.state_dict()
+    reference = DORA.load(full / "dora" / f"{ENV}_1" / f"{ENV}.zip").policy.state_dict()
+    assert all(th.equal(resumed[k], reference[k]) for k in reference)
