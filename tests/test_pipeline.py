@@ -214,3 +214,37 @@ def test_methods_side_by_side(
     # A stage on the existing run for a method it has not run names the command that adds it.
     assert main(["evaluate", "--out", str(finished_run), "--methods", "escp"]) == 1
     assert "has not run escp" in capsys.readouterr().err
+
+
+def test_an_interrupted_training_goes_on_from_its_checkpoint(
+    finished_run: Path, tiny_config: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import torch as th
+
+    from sb3_dora.checkpoint import TrainingInterrupted
+
+    run = tmp_path / "resumed"
+    shutil.copytree(finished_run, run, ignore=shutil.ignore_patterns("models", "logs", "eval"))
+    original, calls = DORA._cql_step, []
+
+    def interrupted_at_13(self, labels):
+        calls.append(1)
+        if len(calls) == 13:  # as the checkpointer does on SIGTERM: write a checkpoint, then stop
+            raise TrainingInterrupted("simulated", run / "none")
+        return original(self, labels)
+
+    monkeypatch.setattr(DORA, "_cql_step", interrupted_at_13)
+    args = ["train", "--out", str(run), "--seeds", "0", "--checkpoint-every-steps", "5", "--no-progress"]
+    assert main(args) == 130
+    checkpoint = run / "models" / "dora" / "seed_0.checkpoint.zip"
+    assert DORA.load(checkpoint).num_timesteps == 10 and not (run / "models" / "dora" / "seed_0.zip").exists()
+    monkeypatch.setattr(DORA, "_cql_step", original)
+    assert main(args) == 0
+    assert not checkpoint.exists() and not (run / "models" / "dora" / "seed_0.checkpoint.prev.zip").exists()
+    resumed = DORA.load(run / "models" / "dora" / "seed_0.zip").policy.state_dict()
+    reference = DORA.load(finished_run / "models" / "dora" / "seed_0.zip").policy.state_dict()
+    assert all(th.equal(resumed[k], reference[k]) for k in reference)
+    # The log goes on from the checkpoint's rows: the same rows as the uninterrupted training's.
+    rows = pd.read_csv(run / "logs" / "dora" / "seed_0" / "progress.csv")
+    expected = pd.read_csv(finished_run / "logs" / "dora" / "seed_0" / "progress.csv")
+    pd.testing.assert_frame_equal(rows[sorted(rows.columns)], expected[sorted(expected.columns)])
