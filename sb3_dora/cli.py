@@ -88,6 +88,8 @@ def _run_settings(args: argparse.Namespace) -> tuple[Path, dict]:
             settings["methods"] = {m: settings["methods"][m] for m in args.methods}
         return out, settings
     settings = pipeline.resolve_settings(args.env, args.preset or "quickstart", args.seeds, args.config, args.methods)
+    if args.command == "run":
+        pipeline.check_report_requirements(settings)  # before minutes of work, not after them
     return pipeline.prepare_run(out, settings), settings
 
 
@@ -95,6 +97,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from sb3_dora import pipeline
 
     out, settings = _run_settings(args)
+    if args.command == "report":
+        pipeline.check_report_requirements(settings)
     progress = not args.no_progress
     if args.command == "run":
         pipeline.collect_stage(out, settings, n_jobs=args.n_jobs, progress_bar=progress)

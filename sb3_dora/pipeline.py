@@ -200,6 +200,34 @@ def resolve_settings(
     }
 
 
+#: The optional packages the report needs: import name -> (what needs it, the extra that installs it).
+REPORT_PACKAGES = {
+    "rliable": ("the interquartile means", "eval"),
+    "matplotlib": ("the figures", "plots"),
+    "sklearn": ("the t-SNE of Fig. 3 for a z of more than 2 dimensions", "plots"),
+}
+
+
+def check_report_requirements(settings: dict[str, Any]) -> None:
+    """Fail before any work when the report stage would fail for a missing optional package.
+
+    :param settings: the run's settings (scikit-learn is needed only when a method's z has more than 2 dimensions)
+    :raises ValueError: naming the missing packages, what needs them and the pip command that installs them
+    """
+    wide = any(method_settings(settings, m).get("latent_dim", 2) > 2 for m in settings["methods"])
+    missing = [
+        (name, why, extra)
+        for name, (why, extra) in REPORT_PACKAGES.items()
+        if (name != "sklearn" or wide) and importlib.util.find_spec(name) is None
+    ]
+    if missing:
+        extras = ",".join(sorted({extra for _, _, extra in missing}))
+        needs = "; ".join(f"{name} for {why}" for name, why, _ in missing)
+        raise ValueError(
+            f'The report needs packages that are not installed ({needs}): pip install "sb3-dora[{extras}]"'
+        )
+
+
 def prepare_run(out: str | os.PathLike, settings: dict[str, Any]) -> Path:
     """Create a run folder, or check that an existing one was made with the same settings (seeds may differ,
     methods may be added; a method already in the run must keep its entries).
@@ -616,6 +644,7 @@ def run(
     :return: the report's path
     """
     settings = resolve_settings(env_id, preset, seeds, config, methods)
+    check_report_requirements(settings)
     out = prepare_run(out, settings)
     collect_stage(out, settings, n_jobs=n_jobs, progress_bar=progress_bar)
     for method in settings["methods"]:

@@ -248,3 +248,29 @@ def test_an_interrupted_training_goes_on_from_its_checkpoint(
     rows = pd.read_csv(run / "logs" / "dora" / "seed_0" / "progress.csv")
     expected = pd.read_csv(finished_run / "logs" / "dora" / "seed_0" / "progress.csv")
     pd.testing.assert_frame_equal(rows[sorted(rows.columns)], expected[sorted(expected.columns)])
+
+
+def test_a_missing_optional_package_is_named_before_any_work(
+    tiny_config: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import importlib.util
+
+    find_spec = importlib.util.find_spec
+    monkeypatch.setattr(
+        importlib.util, "find_spec", lambda name, *a: None if name == "rliable" else find_spec(name, *a)
+    )
+    out = tmp_path / "run"
+    assert main(["run", "--preset", "tiny", "--config", str(tiny_config), "--out", str(out)]) == 1
+    err = capsys.readouterr().err
+    assert "rliable for the interquartile means" in err and 'pip install "sb3-dora[eval]"' in err
+    assert not out.exists()  # nothing was collected or trained
+    # scikit-learn only matters when a method's z needs a t-SNE.
+    monkeypatch.setattr(
+        importlib.util, "find_spec", lambda name, *a: None if name == "sklearn" else find_spec(name, *a)
+    )
+    settings = pipeline.resolve_settings(None, "tiny", config=tiny_config)
+    pipeline.check_report_requirements(settings)
+    with pytest.raises(ValueError, match=r"sklearn for the t-SNE.*sb3-dora\[plots\]"):
+        pipeline.check_report_requirements(
+            pipeline.resolve_settings(None, "tiny", config=tiny_config, methods=["focal"])
+        )
