@@ -21,6 +21,7 @@ from sb3_dora.data import MultiTaskDataset
 from sb3_dora.data.collect import TransitionRecorder, record_rollouts
 from sb3_dora.data.storage import TaskDataset, build_meta
 from sb3_dora.diagnostics import linear_probe_r2
+from sb3_dora.dora.dora import PRECISIONS
 
 ENV_ID = "DoraPendulumGravity-v0"
 
@@ -288,3 +289,39 @@ def test_authors_growing_buffer_grows_by_one_transition_per_step(
     monkeypatch.setattr(model.dataset, "sample_windows", recording)
     model.train_encoder(3)
     assert sizes == [20_001, 20_002, 20_003]
+
+
+@pytest.mark.parametrize("name", ["DoraEncoder", *sorted(ENCODERS), "NoContextEncoder"])
+def test_bfloat16_training_is_finite_and_saves_a_float32_model(
+    name: str, random_collected: Path, tmp_path: Path
+) -> None:
+    spec = dict(ENCODERS.get(name, {}))
+    latent_dim = spec.pop("latent_dim", 0 if name == "NoContextEncoder" else 2)
+    kwargs = {**TINY_DORA, "encoder_steps": 20, "latent_dim": latent_dim, "precision": "bfloat16"}
+    kwargs["policy_kwargs"] = dict(net_arch=[16], context_encoder_class=name, **spec)
+    model = DORA(dataset=random_collected, **kwargs)
+    model.set_logger(configure(str(tmp_path), ["csv"]))
+    model.learn(20, log_interval=10)
+    with open(tmp_path / "progress.csv") as f:
+        rows = [r for r in csv.DictReader(f) if r.get("train/critic_loss")]
+    assert rows and all(np.isfinite(float(r["train/critic_loss"])) for r in rows)
+    model.save(tmp_path / "m.zip")
+    loaded = DORA.load(tmp_path / "m.zip", device="cpu")
+    assert loaded.precision == "bfloat16" and {p.dtype for p in loaded.policy.parameters()} == {th.float32}
+    action, _ = loaded.predict(np.zeros(9))
+    assert action.dtype == np.float32 and np.isfinite(action).all()
+
+
+def test_bfloat16_changes_the_matmuls_only(random_collected: Path) -> None:
+    # The same seed in both precisions: close (bfloat16 keeps 8 bits of mantissa), not equal (it is not a no-op).
+    models = {p: DORA(dataset=random_collected, **{**TINY_DORA, "encoder_steps": 5}, precision=p) for p in PRECISIONS}
+    windows = th.as_tensor(models["float32"].dataset.windows(np.arange(64)))
+    z = {}
+    for precision, model in models.items():
+        with model._autocast():
+            z[precision] = model.policy.context_encoder(windows)
+    assert z["bfloat16"].dtype == th.float32
+    assert not th.equal(z["bfloat16"], z["float32"])
+    th.testing.assert_close(z["bfloat16"], z["float32"], atol=0.05, rtol=0.05)
+    with pytest.raises(ValueError, match="Unknown precision 'float16'"):
+        DORA(dataset=random_collected, precision="float16")

@@ -49,6 +49,8 @@ SelfDORA = TypeVar("SelfDORA", bound="DORA")
 
 #: Transitions labelled with z per batched encoder pass (bounded memory for large datasets).
 LABEL_CHUNK = 8192
+#: Training precisions (``DORA(precision=...)``).
+PRECISIONS = ("float32", "bfloat16")
 #: The DORA authors' encoder buffer holds this many transitions before the first encoder step.
 AUTHORS_BUFFER_START = 20_000
 
@@ -117,6 +119,10 @@ class DORA(BaseAlgorithm):
         (None: none by count)
     :param checkpoint_every_minutes: with ``learn(checkpoint_path=...)``, minutes between two checkpoints
         (None: none by time)
+    :param precision: ``"float32"`` or ``"bfloat16"``: mixed precision of both training stages on CPU and CUDA
+        (``torch.autocast``): the matmul-heavy forward passes (and so their backward passes) in bfloat16; the
+        master weights, optimizer states, losses, logsumexp, log-probabilities, task means and targets in
+        float32. Prediction and the labelling of the data always run in float32, and a saved model is float32.
     :param observe_task: train and act on observations with the true task parameter ``u`` appended (the
         ``oracle`` reference row, with ``latent_dim=0`` and :class:`~sb3_dora.encoders.NoContextEncoder`): the
         dataset's observations get their task's ``u``, and evaluation makes its envs with ``observe_task=True``
@@ -161,6 +167,7 @@ class DORA(BaseAlgorithm):
         authors_growing_buffer: bool = False,
         authors_cql_logsumexp: bool = False,
         observe_task: bool = False,
+        precision: str = "float32",
         checkpoint_every_steps: int | None = CHECKPOINT_EVERY_STEPS,
         checkpoint_every_minutes: float | None = CHECKPOINT_EVERY_MINUTES,
         policy_kwargs: dict[str, Any] | None = None,
@@ -205,6 +212,9 @@ class DORA(BaseAlgorithm):
         self.authors_growing_buffer = bool(authors_growing_buffer)
         self.authors_cql_logsumexp = bool(authors_cql_logsumexp)
         self.observe_task = bool(observe_task)
+        if precision not in PRECISIONS:
+            raise ValueError(f"Unknown precision {precision!r}: use one of {', '.join(PRECISIONS)}.")
+        self.precision = precision
         self.checkpoint_every_steps = checkpoint_every_steps
         self.checkpoint_every_minutes = checkpoint_every_minutes
         self.encoder_trained = False
@@ -393,6 +403,10 @@ class DORA(BaseAlgorithm):
         callback.on_training_end()
         return self
 
+    def _autocast(self) -> th.autocast:
+        """Mixed precision of the forward passes: bfloat16 matmuls with ``precision="bfloat16"``, else a no-op."""
+        return th.autocast(self.device.type, dtype=th.bfloat16, enabled=self.precision == "bfloat16")
+
     def _checkpointer(self, path: str | os.PathLike | None) -> Checkpointer | None:
         if path is None:
             return None
@@ -459,9 +473,10 @@ class DORA(BaseAlgorithm):
         for step in range(first, steps + 1):
             buffer_size = AUTHORS_BUFFER_START + step if self.authors_growing_buffer else None
             windows, task_ids = dataset.sample_windows(self.encoder_batch_size, self._rng, buffer_size=buffer_size)
-            loss, logs = encoder.representation_loss(
-                th.as_tensor(windows, device=self.device), th.as_tensor(task_ids, device=self.device)
-            )
+            with self._autocast():  # the encoders return z in float32: their losses are float32
+                loss, logs = encoder.representation_loss(
+                    th.as_tensor(windows, device=self.device), th.as_tensor(task_ids, device=self.device)
+                )
             self._check_finite({"loss": loss.detach(), **logs}, "encoder", step)
             self.encoder_optimizer.zero_grad(set_to_none=True)
             loss.backward()
@@ -596,9 +611,10 @@ class DORA(BaseAlgorithm):
 
         # Actor: minimise E[alpha * log pi(a|s,z) - min_k Q_k(s,z,a)], a ~ pi; the critics are held fixed.
         ent_coef = self.log_ent_coef.detach().exp()
-        pi_actions, pi_log_prob = policy.actor.sample(actor_in)
         policy.critic.requires_grad_(False)
-        q_pi = policy.critic(th.cat([critic_ctx, pi_actions], dim=-1)).min(dim=0).values
+        with self._autocast():  # forward passes only: the networks return float32, the losses are float32
+            pi_actions, pi_log_prob = policy.actor.sample(actor_in)
+            q_pi = policy.critic(th.cat([critic_ctx, pi_actions], dim=-1)).min(dim=0).values
         policy.critic.requires_grad_(True)
         actor_loss = (ent_coef * pi_log_prob - q_pi).mean()
         self.actor_optimizer.zero_grad(set_to_none=True)
@@ -611,7 +627,7 @@ class DORA(BaseAlgorithm):
         ent_coef_loss.backward()
         self.ent_coef_optimizer.step()
 
-        with th.no_grad():
+        with th.no_grad(), self._autocast():
             # Deterministic backup: y = r + gamma (1 - d) min_k Q'_k(s', z', a'), a' ~ pi(.|s', z'), no entropy term.
             next_actions = policy.actor.sample(next_actor_in)[0]
             next_q = policy.critic_target(th.cat([next_critic_ctx, next_actions], dim=-1)).min(dim=0).values
@@ -629,7 +645,8 @@ class DORA(BaseAlgorithm):
         # One fused pass of both critics over the data action and the 3n sampled actions, all at (s, z).
         all_actions = th.cat([actions.unsqueeze(0), sampled])  # (1 + 3n, B, |A|)
         ctx = critic_ctx.unsqueeze(0).expand(all_actions.shape[0], -1, -1)
-        q_all = policy.critic(th.cat([ctx, all_actions], dim=-1).reshape(-1, critic_ctx.shape[-1] + act_dim))
+        with self._autocast():
+            q_all = policy.critic(th.cat([ctx, all_actions], dim=-1).reshape(-1, critic_ctx.shape[-1] + act_dim))
         q_all = q_all.view(policy.n_critics, 1 + 3 * n_act, self.batch_size)
         q_data = q_all[:, 0]  # (n_critics, B)
         td_loss = (q_data - target_q).square().mean(dim=-1).sum()

@@ -79,7 +79,8 @@ class EnsembleCritic(nn.Module):
 
     def forward(self, x: th.Tensor) -> th.Tensor:
         """:param x: ``[s, z, a]`` of shape ``(B, in_dim)``. :return: Q-values of shape ``(n_critics, B)``."""
-        return self.net(x.unsqueeze(0).expand(self.n_critics, -1, -1)).squeeze(-1)
+        # float32 out whatever the precision of the matmuls (autocast): the losses are computed in float32
+        return self.net(x.unsqueeze(0).expand(self.n_critics, -1, -1)).squeeze(-1).float()
 
 
 class SquashedGaussianActor(nn.Module):
@@ -110,7 +111,9 @@ class SquashedGaussianActor(nn.Module):
     def distribution(self, features: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         """:return: mean and standard deviation of the pre-tanh Gaussian."""
         latent = self.latent(features)
-        return self.mu(latent), self.log_std(latent).clamp(self.log_std_min, LOG_STD_MAX).exp()
+        # float32 out whatever the precision of the matmuls (autocast): log-probabilities are computed in float32
+        mean, log_std = self.mu(latent).float(), self.log_std(latent).float()
+        return mean, log_std.clamp(self.log_std_min, LOG_STD_MAX).exp()
 
     def forward(self, features: th.Tensor, deterministic: bool = True) -> th.Tensor:
         """:return: an action in ``[-1, 1]``: ``tanh(mean)`` if deterministic, else a sample."""

@@ -18,8 +18,8 @@ Reference: PKU-AI-Edge/CORRO ``train_contrastive.py`` (``create_negatives``, ``c
 
 Deviations: CORRO's transitions and CVAE include the reward; our windows carry ``(s_j, a_{j-1})`` only, so the
 reward is left out everywhere (the reward function is the same in every task of a family, the paper's own
-argument for generative negatives). The CVAE works on states standardised by the dataset's mean and standard
-deviation (the pitfall of raw MSE dominated by velocities). The CVAE is needed for training only: prediction
+argument for generative negatives). The CVAE works on states and actions standardised by the dataset's means and
+standard deviations (the pitfall of raw MSE dominated by velocities). The CVAE is needed for training only: prediction
 uses the transition encoder alone, so the CVAE is not part of the saved model. CORRO's attention aggregator,
 trained by the SAC critic, does not fit the frozen-encoder pipeline that all methods share here: the mean
 aggregator (CORRO's own option) is used.
@@ -43,7 +43,7 @@ if TYPE_CHECKING:
 
 
 class TransitionCVAE(nn.Module):
-    """A conditional VAE of the next state given ``(s, a)``, on standardised states.
+    """A conditional VAE of the next state given ``(s, a)``, on standardised states and actions.
 
     :param obs_dim: size of a state
     :param act_dim: size of an action
@@ -145,11 +145,13 @@ class CorroEncoder(ContextEncoder):
         )
         self.state_mean: th.Tensor | None = None
         self.state_std: th.Tensor | None = None
+        self.action_mean: th.Tensor | None = None
+        self.action_std: th.Tensor | None = None
         self.cvae_loss: float | None = None  # the last epoch's mean CVAE loss
 
     def embed(self, transitions: th.Tensor) -> th.Tensor:
         """:return: unit-norm embeddings of transitions ``(..., 2 * obs_dim + act_dim)``."""
-        return F.normalize(self.transition_encoder(transitions), dim=-1)
+        return F.normalize(self.transition_encoder(transitions).float(), dim=-1)
 
     def forward(self, windows: th.Tensor) -> th.Tensor:
         self.check_windows(windows)
@@ -166,9 +168,11 @@ class CorroEncoder(ContextEncoder):
         observations = np.concatenate([dataset.observations, dataset.next_observations])
         self.state_mean = th.as_tensor(observations.mean(0), device=device)
         self.state_std = th.as_tensor(observations.std(0) + 1e-6, device=device)
+        self.action_mean = th.as_tensor(dataset.actions.mean(0), device=device)
+        self.action_std = th.as_tensor(dataset.actions.std(0) + 1e-6, device=device)
         obs = self._standardise(th.as_tensor(dataset.observations, device=device))
         next_obs = self._standardise(th.as_tensor(dataset.next_observations, device=device))
-        actions = th.as_tensor(dataset.actions, device=device)
+        actions = self._standardise_actions(th.as_tensor(dataset.actions, device=device))
         optimizer = th.optim.Adam(self.cvae.parameters(), lr=self.cvae_lr)
         self.cvae.train(True)
         for _ in range(self.cvae_epochs):
@@ -190,6 +194,8 @@ class CorroEncoder(ContextEncoder):
             "cvae": {k: v.detach().clone() for k, v in self.cvae.state_dict().items()},
             "state_mean": self.state_mean,
             "state_std": self.state_std,
+            "action_mean": self.action_mean,
+            "action_std": self.action_std,
         }
 
     def load_training_state(self, state: dict[str, Any]) -> None:
@@ -199,15 +205,20 @@ class CorroEncoder(ContextEncoder):
         self.cvae.to(device).train(False)
         self.cvae.requires_grad_(False)
         self.state_mean, self.state_std = state["state_mean"].to(device), state["state_std"].to(device)
+        self.action_mean, self.action_std = state["action_mean"].to(device), state["action_std"].to(device)
 
     def _standardise(self, states: th.Tensor) -> th.Tensor:
         return (states - self.state_mean) / self.state_std
+
+    def _standardise_actions(self, actions: th.Tensor) -> th.Tensor:
+        return (actions - self.action_mean) / self.action_std
 
     def negatives(self, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
         """Generated next states at ``(s, a)`` (in the env's units), shape ``(n_negatives, batch, obs_dim)``."""
         if self.state_mean is None:
             raise RuntimeError("CORRO's generative model is not fitted: call setup_data(dataset) before training.")
-        generated = self.cvae.sample(self._standardise(obs), actions, self.n_negatives)
+        generated = self.cvae.sample(self._standardise(obs), self._standardise_actions(actions), self.n_negatives)
+        generated = generated.float()
         return generated * self.state_std + self.state_mean
 
     def representation_loss(self, windows: th.Tensor, task_ids: th.Tensor) -> tuple[th.Tensor, dict[str, th.Tensor]]:

@@ -111,7 +111,7 @@ class FocalEncoder(ContextEncoder):
     def embed_transitions(self, windows: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         """:return: the embeddings ``(batch, H - 1, latent_dim)`` of the window's transitions and their mask."""
         transitions, mask = window_transitions(windows, self.obs_dim)
-        return th.tanh(self.transition_encoder(transitions)), mask
+        return th.tanh(self.transition_encoder(transitions).float()), mask
 
     def forward(self, windows: th.Tensor) -> th.Tensor:
         self.check_windows(windows)

@@ -69,7 +69,7 @@ class GruWindowEncoder(ContextEncoder):
         :return: shape ``(batch, H, latent_dim)``; entry ``t`` encodes the first ``t + 1`` tokens
         """
         hidden, _ = self.gru(self.token_layer(windows))
-        return th.tanh(self.head(hidden))
+        return th.tanh(self.head(hidden).float())  # float32 z whatever the precision of the matmuls
 
     def forward(self, windows: th.Tensor) -> th.Tensor:
         self.check_windows(windows)
