@@ -6,7 +6,9 @@ every network) are counted by ``torch.utils.flop_counter``; the peak is a large 
 same run. A second table gives the encoder updates per second of every method of ``zoo_configs/dora.yml``'s
 registry that has an encoder (batch 256, H = 8; CORRO's CVAE fitted for one epoch first, not timed).
 
-    python benchmarks/dora_updates.py [--device cpu] [--seconds 10]
+    python benchmarks/dora_updates.py [--device cpu] [--seconds 10] [--precisions float32,bfloat16]
+
+Each precision's rates are set against that precision's matmul peak, measured in the same run.
 """
 
 from __future__ import annotations
@@ -62,9 +64,9 @@ def rate(step, seconds: float, sync) -> float:
     return n / (time.perf_counter() - start)
 
 
-def matmul_peak(device: th.device, seconds: float, sync) -> float:
-    a = th.randn(2048, 2048, device=device)
-    b = th.randn(2048, 2048, device=device)
+def matmul_peak(device: th.device, seconds: float, sync, dtype: th.dtype = th.float32) -> float:
+    a = th.randn(2048, 2048, device=device, dtype=dtype)
+    b = th.randn(2048, 2048, device=device, dtype=dtype)
     return rate(lambda: a @ b, seconds, sync) * 2 * 2048**3 / 1e9
 
 
@@ -100,32 +102,43 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--seconds", type=float, default=10.0)
+    parser.add_argument("--precisions", default="float32,bfloat16", help="comma-separated: float32, bfloat16")
     args = parser.parse_args()
     device = th.device(args.device)
     sync = th.cuda.synchronize if device.type == "cuda" else (lambda: None)
     data = synthetic_dataset()
-    peak = matmul_peak(device, args.seconds / 2, sync)
-    print(f"device {device}, torch threads {th.get_num_threads()}, float32 matmul 2048^3: {peak:.1f} GFLOP/s")
+    precisions = [p.strip() for p in args.precisions.split(",") if p.strip()]
+    dtypes = {"float32": th.float32, "bfloat16": th.bfloat16}
+    peaks = {p: matmul_peak(device, args.seconds / 2, sync, dtypes[p]) for p in precisions}
+    print(f"device {device}, torch threads {th.get_num_threads()}")
+    for precision, peak in peaks.items():
+        print(f"{precision} matmul 2048^3: {peak:.1f} GFLOP/s")
     print(
-        f"{'preset':<7} {'encoder upd/s':>13} {'CQL upd/s':>10} {'CQL GFLOP/upd':>14} {'CQL GFLOP/s':>12}"
-        f" {'of peak':>8}"
+        f"{'preset':<7} {'precision':<9} {'encoder upd/s':>13} {'CQL upd/s':>10} {'CQL GFLOP/upd':>14}"
+        f" {'CQL GFLOP/s':>12} {'of peak':>8}"
     )
     for name, preset in PRESETS.items():
-        model = DORA(dataset=data, encoder_steps=0, device=device, seed=0, **preset)
-        model.policy.context_encoder.setup_tasks(data.n_tasks)
-        encoder_rate = rate(lambda model=model: encoder_step(model, data, device), args.seconds, sync)
-        model.train_encoder(0)
-        labels = model._label_transitions()
-        counter = FlopCounterMode(display=False)
-        with counter:
-            model._cql_step(labels)
-        flops = counter.get_total_flops()
-        cql_rate = rate(lambda model=model, labels=labels: model._cql_step(labels), args.seconds, sync)
-        achieved = flops * cql_rate / 1e9
-        print(
-            f"{name:<7} {encoder_rate:>13.0f} {cql_rate:>10.1f} {flops / 1e9:>14.3f} {achieved:>12.1f} "
-            f"{achieved / peak:>8.0%}"
-        )
+        for precision in precisions:
+            model = DORA(dataset=data, encoder_steps=0, device=device, seed=0, precision=precision, **preset)
+            model.policy.context_encoder.setup_tasks(data.n_tasks)
+
+            def step(model=model) -> None:
+                with model._autocast():
+                    encoder_step(model, data, device)
+
+            encoder_rate = rate(step, args.seconds, sync)
+            model.train_encoder(0)
+            labels = model._label_transitions()
+            counter = FlopCounterMode(display=False)
+            with counter:
+                model._cql_step(labels)
+            flops = counter.get_total_flops()
+            cql_rate = rate(lambda model=model, labels=labels: model._cql_step(labels), args.seconds, sync)
+            achieved = flops * cql_rate / 1e9
+            print(
+                f"{name:<7} {precision:<9} {encoder_rate:>13.0f} {cql_rate:>10.1f} {flops / 1e9:>14.3f} "
+                f"{achieved:>12.1f} {achieved / peaks[precision]:>8.0%}"
+            )
     method_encoder_rates(data, device, args.seconds, sync)
 
 

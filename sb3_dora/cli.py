@@ -87,7 +87,9 @@ def _run_settings(args: argparse.Namespace) -> tuple[Path, dict]:
                 )
             settings["methods"] = {m: settings["methods"][m] for m in args.methods}
         return out, settings
-    settings = pipeline.resolve_settings(args.env, args.preset or "quickstart", args.seeds, args.config, args.methods)
+    settings = pipeline.resolve_settings(
+        args.env, args.preset or "quickstart", args.seeds, args.config, args.methods, args.precision
+    )
     if args.command == "run":
         pipeline.check_report_requirements(settings)  # before minutes of work, not after them
     return pipeline.prepare_run(out, settings), settings
@@ -169,6 +171,13 @@ def build_parser() -> argparse.ArgumentParser:
             help="methods of the config's registry, e.g. dora,escp,focal,corro,cql,oracle (default: the preset's)",
         )
         stage.add_argument("--config", default=None, help="a DORA config (default: zoo_configs/dora.yml)")
+        stage.add_argument(
+            "--precision",
+            choices=("float32", "bfloat16"),
+            default=None,
+            help="training precision (default: the config's, float32); bfloat16 is mixed precision for CPUs with "
+            "AMX / AVX-512 BF16 and for GPUs",
+        )
         stage.add_argument("--no-progress", action="store_true", help="no progress bars")
         if name == "run":
             stage.add_argument("--n-jobs", type=int, default=2, help="tasks collected in parallel processes")

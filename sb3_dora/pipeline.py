@@ -139,6 +139,7 @@ def resolve_settings(
     seeds: Sequence[int] | None = None,
     config: str | os.PathLike | None = None,
     methods: Sequence[str] | None = None,
+    precision: str | None = None,
 ) -> dict[str, Any]:
     """The settings of a run: the env's DORA entry with the preset's replacements, and the methods it runs.
 
@@ -147,6 +148,7 @@ def resolve_settings(
     :param seeds: training seeds, default the preset's
     :param config: a dora.yml, default the packaged one
     :param methods: names of the config's method registry, default the preset's ``methods`` (or ``dora``)
+    :param precision: ``"float32"`` or ``"bfloat16"`` for every training (default the config's)
     :return: ``env_id``, ``preset``, ``seeds``, ``methods`` (name -> registry entries), ``checkpoint``
         (``every_steps``, ``every_minutes`` of the trainings' checkpoints), ``collect`` (tasks,
         transitions, sac), ``dora`` (constructor arguments shared by the methods), ``n_timesteps`` (CQL steps),
@@ -170,6 +172,8 @@ def resolve_settings(
     if env_id is None:
         raise ValueError(f"Preset {preset!r} names no env: pass --env, e.g. --env DoraCheetahGravity-v0.")
     dora = merge(load_hyperparams(env_id, config_path), chosen.get("dora") or {})
+    if precision is not None:
+        dora["precision"] = precision
     n_timesteps = int(float(dora.pop("n_timesteps")))
     dora.pop("dataset", None)  # the run's own data folder replaces it
     collect = dict(chosen.get("collect") or {})
