@@ -101,6 +101,8 @@ methods:
 #   collect:  tasks and transitions per task of the behaviour data; sac: entries replacing zoo_configs/sac.yml's
 #   dora:     entries replacing the env's DORA settings above
 #   evaluate: protocols (sb3_dora.evaluation.PROTOCOLS) and episodes per test task
+#   checkpoint: every_steps / every_minutes of the trainings' checkpoints (default 10000 / 10; not part of a
+#             run's identity; --checkpoint-every-steps / --checkpoint-every-minutes replace them)
 presets:
   # The README's main job: minutes on a 2-core CPU. Smaller SAC and DORA networks, 4 training tasks.
   quickstart:
