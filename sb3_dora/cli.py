@@ -208,7 +208,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if str(interrupt):  # a training's TrainingInterrupted: where its checkpoint is
             print(f"sb3-dora {args.command}: {interrupt}", file=sys.stderr)
         print(
-            f"sb3-dora {args.command}: interrupted; finished datasets, models and evaluations are kept and an "
+            f"sb3-dora {args.command}: interrupted; finished tasks are kept (datasets, models, evaluations) and an "
             "unfinished training goes on from its checkpoint: run the same command to go on.",
             file=sys.stderr,
         )
