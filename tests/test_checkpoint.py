@@ -64,13 +64,14 @@ def _resume(path: Path, data: Path) -> DORA:
     return model.learn(CQL_STEPS - model.num_timesteps, reset_num_timesteps=False, checkpoint_path=path)
 
 
-@pytest.mark.parametrize("family", sorted(FAMILIES))
-@pytest.mark.parametrize("stage", ["encoder", "cql"])
+#: Every family in the CQL stage, and every family with an encoder stage in it.
+CRASHES = [(family, "cql") for family in sorted(FAMILIES)] + [(f, "encoder") for f in sorted(FAMILIES) if f != "cql"]
+
+
+@pytest.mark.parametrize(("family", "stage"), CRASHES)
 def test_resume_after_a_crash_in_each_stage_is_exact(
     family: str, stage: str, random_collected: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    if family == "cql" and stage == "encoder":
-        pytest.skip("no encoder stage without a context")
     reference = _weights(_model(random_collected, family).learn(CQL_STEPS))
     path = tmp_path / "ckpt.zip"
     model = _model(random_collected, family)
