@@ -111,6 +111,7 @@ class MultiTaskDataset:
         is_start[self.offsets] = True
         self.episode_start = np.maximum.accumulate(np.where(is_start, np.arange(len(is_start)), 0))
         self._positions = np.arange(-self.history_len + 1, 1, dtype=np.int64)
+        self._replay_order: np.ndarray | None = None  # computed on first use (the authors' growing buffer)
 
     @classmethod
     def load(cls, path: str | os.PathLike, history_len: int = 8, observe_task: bool = False) -> MultiTaskDataset:
@@ -190,12 +191,12 @@ class MultiTaskDataset:
         :return: global transition indices, a permutation of ``range(len(self))``
         """
         starts = np.flatnonzero(self.episode_start == np.arange(len(self)))
+        # Each episode's rank within its task (tasks are contiguous and ordered: count from the task's first),
+        # then each transition's episode rank: one stable sort by (rank, task) keeps the episodes whole.
         task_of = self.task_ids[starts]
-        # The episode's rank within its task (tasks are contiguous and ordered: count from the task's first).
         rank = np.arange(len(starts)) - np.searchsorted(task_of, task_of)
-        ends = np.append(starts[1:], len(self))
-        episodes = sorted(range(len(starts)), key=lambda e: (rank[e], task_of[e]))
-        return np.concatenate([np.arange(starts[e], ends[e]) for e in episodes])
+        episode_rank = rank[np.searchsorted(starts, np.arange(len(self)), side="right") - 1]
+        return np.lexsort((np.arange(len(self)), self.task_ids, episode_rank))
 
     def sample_indices(self, batch_size: int, rng: np.random.Generator, buffer_size: int | None = None) -> np.ndarray:
         """Transition indices drawn as Algorithm 1 does: a task uniformly, then a transition uniformly within it.
@@ -207,7 +208,7 @@ class MultiTaskDataset:
         :return: global transition indices, shape ``(batch_size,)``
         """
         if buffer_size is not None:
-            if not hasattr(self, "_replay_order"):
+            if self._replay_order is None:
                 self._replay_order = self.replay_order()
             size = min(max(int(buffer_size), 1), len(self))
             return self._replay_order[rng.integers(size, size=batch_size)]

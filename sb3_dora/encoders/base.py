@@ -71,7 +71,7 @@ class ContextEncoder(nn.Module, ABC):
         for name, value in state["buffers"].items():
             module_name, _, buffer_name = name.rpartition(".")
             module = self.get_submodule(module_name) if module_name else self
-            setattr(module, buffer_name, value.to(next(iter(self.buffers()), value).device))
+            setattr(module, buffer_name, value.to(getattr(module, buffer_name).device))  # setup_tasks placed it
 
     def setup_tasks(self, n_tasks: int) -> None:
         """Prepare per-task training state (called once before the encoder is trained).

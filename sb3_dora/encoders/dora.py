@@ -123,7 +123,7 @@ class DoraEncoder(GruWindowEncoder):
         """The authors' InfoNCE over task means (module docstring)."""
         self.update_task_means(z, task_ids, AUTHORS_EMA_LAMBDA)
         present, batch_means = self.batch_task_means(z, task_ids)
-        absent = th.nonzero(self.task_seen & ~th.isin(th.arange(self.n_tasks, device=z.device), present)).squeeze(-1)
+        absent = self.seen_absent_tasks(present)
         queries = th.cat([batch_means, self.task_means[absent]])
         keys = self.task_means[th.cat([present, absent])]
         distance = ((queries.unsqueeze(0) - keys.unsqueeze(1)).square().sum(-1) + 1e-6).sqrt()  # [key i, query j]

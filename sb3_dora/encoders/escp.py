@@ -120,9 +120,7 @@ class EscpEncoder(GruWindowEncoder):
         :return: the scalar loss
         """
         present, batch_means = self.batch_task_means(z, task_ids)
-        absent = self.task_seen.clone()
-        absent[present] = False
-        y = th.cat([batch_means, self.task_means[absent].detach()]).double()
+        y = th.cat([batch_means, self.task_means[self.seen_absent_tasks(present)].detach()]).double()
         return -th.logdet(self.kernel_matrix(y)).to(z.dtype)
 
     def representation_loss(self, windows: th.Tensor, task_ids: th.Tensor) -> tuple[th.Tensor, dict[str, th.Tensor]]:

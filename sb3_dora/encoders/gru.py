@@ -87,6 +87,12 @@ class GruWindowEncoder(ContextEncoder):
         present = th.nonzero(counts > 0).squeeze(-1)
         return present, sums[present] / counts[present, None]
 
+    def seen_absent_tasks(self, present: th.Tensor) -> th.Tensor:
+        """:return: the ids (ascending) of the tasks seen before that are not in ``present``."""
+        absent = self.task_seen.clone()
+        absent[present] = False
+        return th.nonzero(absent).squeeze(-1)
+
     def update_task_means(self, z: th.Tensor, task_ids: th.Tensor, rate: float) -> None:
         """``zbar_j <- rate * mean_batch(z_j) + (1 - rate) * zbar_j`` for the tasks in the batch (detached); a task
         seen for the first time takes its batch mean; absent tasks keep theirs.
