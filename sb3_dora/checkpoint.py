@@ -62,6 +62,7 @@ class Checkpointer:
     :param every_steps: write every this many gradient steps (None: never by count)
     :param every_minutes: write when this many minutes have passed since the last one (None: never by time)
     :param save: writes the model to a path (``model.save``)
+    :param on_write: called with the checkpoint's path after each write (a remote worker sends it home)
     """
 
     def __init__(
@@ -70,6 +71,7 @@ class Checkpointer:
         save: Callable[[Path], None],
         every_steps: int | None = CHECKPOINT_EVERY_STEPS,
         every_minutes: float | None = CHECKPOINT_EVERY_MINUTES,
+        on_write: Callable[[Path], None] | None = None,
     ) -> None:
         self.path = Path(path)
         if self.path.suffix != ".zip":
@@ -78,6 +80,7 @@ class Checkpointer:
             if value is not None and not value > 0:
                 raise ValueError(f"checkpoint {name} must be positive or None, got {value!r}.")
         self.save = save
+        self.on_write = on_write
         self.every_steps = every_steps
         self.every_minutes = every_minutes
         self.signal_name: str | None = None
@@ -115,6 +118,8 @@ class Checkpointer:
             tmp.unlink(missing_ok=True)
         self._steps = 0
         self._last_time = time.monotonic()
+        if self.on_write is not None:
+            self.on_write(self.path)
         return self.path
 
     def after_step(self, where: str) -> None:

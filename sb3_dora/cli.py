@@ -17,9 +17,16 @@ def _int_list(text: str) -> list[int]:
         raise argparse.ArgumentTypeError(f"expected comma-separated integers such as 0,1,2; got {text!r}") from None
 
 
+def _backend(args: argparse.Namespace):
+    from sb3_dora.backends import make_backend
+
+    return make_backend(args.backend, args.n_jobs, getattr(args, "threads", 1), args.ray_address)
+
+
 def _cmd_collect(args: argparse.Namespace) -> int:
     from sb3_dora.data.collect import collect
 
+    backend = _backend(args)  # before any work: a missing Ray fails here
     folders = collect(
         args.env,
         args.out,
@@ -30,6 +37,7 @@ def _cmd_collect(args: argparse.Namespace) -> int:
         storage=args.storage,
         config=args.config,
         progress_bar=not args.no_progress,
+        backend=backend,
     )
     print(
         f"{len(folders)} task dataset(s) in {Path(args.out).resolve()}: inspect them with `sb3-dora inspect {args.out}`"
@@ -98,12 +106,13 @@ def _run_settings(args: argparse.Namespace) -> tuple[Path, dict]:
 def _cmd_run(args: argparse.Namespace) -> int:
     from sb3_dora import pipeline
 
+    backend = _backend(args) if args.command != "report" else None  # a missing Ray fails before any work
     out, settings = _run_settings(args)
     if args.command == "report":
         pipeline.check_report_requirements(settings)
     progress = not args.no_progress
     if args.command == "run":
-        pipeline.collect_stage(out, settings, n_jobs=args.n_jobs, progress_bar=progress)
+        pipeline.collect_stage(out, settings, n_jobs=args.n_jobs, progress_bar=progress, backend=backend)
     runs = [(method, seed) for method in settings["methods"] for seed in settings["seeds"]]
     checkpoint = {
         key: value
@@ -113,20 +122,30 @@ def _cmd_run(args: argparse.Namespace) -> int:
         )
         if value is not None
     }
-    if args.command in ("run", "train"):
+    stages = {"run": ("train", "evaluate"), "train": ("train",), "evaluate": ("evaluate",)}.get(args.command, ())
+    if stages:
+        pipeline.run_stages(out, settings, stages, backend, progress_bar=progress, checkpoint=checkpoint)
         for method, seed in runs:
-            path = pipeline.train_stage(out, settings, method, seed, progress_bar=progress, checkpoint=checkpoint)
-            print(f"model: {path.resolve()}")
-    if args.command in ("run", "evaluate"):
-        for method, seed in runs:
-            episodes, _ = pipeline.evaluate_stage(out, settings, method, seed, progress_bar=progress)
-            print(f"evaluation: {episodes.resolve()}")
+            if "train" in stages:
+                print(f"model: {pipeline.model_path(out, method, seed).resolve()}")
+            if "evaluate" in stages:
+                print(f"evaluation: {pipeline.eval_paths(out, method, seed)[0].resolve()}")
     if args.command in ("run", "report"):
         report = pipeline.report_stage(out, settings)
         print(report.read_text().split("## Encoder diagnostics")[0].rstrip())
         print(f"\nreport: {report.resolve()}\nresults: {(out / 'results.csv').resolve()}")
         print(f"figures: {(out / 'figures').resolve()}\ntraining logs: {(out / 'logs').resolve()}")
     return 0
+
+
+def _add_backend_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--backend",
+        choices=("local", "ray"),
+        default="local",
+        help="where the jobs run: this machine's processes (default), or Ray tasks (pip install sb3-dora[ray])",
+    )
+    parser.add_argument("--ray-address", default=None, help="an existing Ray cluster's address (default: a local Ray)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -139,11 +158,12 @@ def build_parser() -> argparse.ArgumentParser:
     collect.add_argument("--out", required=True, help="dataset folder (created; finished tasks are kept)")
     collect.add_argument("--tasks", type=_int_list, default=None, help="train task indices, e.g. 0,1,2 (default all)")
     collect.add_argument("--transitions", type=int, default=None, help="transitions per task (default: the config's)")
-    collect.add_argument("--n-jobs", type=int, default=1, help="tasks collected in parallel processes")
+    collect.add_argument("--n-jobs", type=int, default=1, help="tasks collected at once (local processes or Ray)")
     collect.add_argument("--seed", type=int, default=0)
     collect.add_argument("--storage", choices=STORAGE_FORMATS, default="minari")
     collect.add_argument("--config", default=None, help="rl-zoo SAC config (default: zoo_configs/sac.yml)")
     collect.add_argument("--no-progress", action="store_true", help="no progress bar")
+    _add_backend_arguments(collect)
     collect.set_defaults(func=_cmd_collect)
 
     inspect = commands.add_parser("inspect", help="validate a dataset folder and print a table per task")
@@ -179,8 +199,21 @@ def build_parser() -> argparse.ArgumentParser:
             "AMX / AVX-512 BF16 and for GPUs",
         )
         stage.add_argument("--no-progress", action="store_true", help="no progress bars")
-        if name == "run":
-            stage.add_argument("--n-jobs", type=int, default=2, help="tasks collected in parallel processes")
+        if name != "report":
+            stage.add_argument(
+                "--n-jobs",
+                type=int,
+                default=2,
+                help="jobs at once: collection tasks, and the trainings and evaluations of the methods and seeds",
+            )
+            stage.add_argument(
+                "--threads",
+                type=int,
+                default=1,
+                help="torch threads of each training and evaluation (the same value gives the same numbers with "
+                "any --n-jobs and --backend)",
+            )
+            _add_backend_arguments(stage)
         if name in ("run", "train"):
             stage.add_argument(
                 "--checkpoint-every-steps", type=int, default=None, help="gradient steps between two checkpoints"

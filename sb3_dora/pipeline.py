@@ -30,15 +30,17 @@ import copy
 import importlib.util
 import json
 import os
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
 import pandas as pd
 import yaml
 from stable_baselines3.common.logger import configure
+from tqdm.auto import tqdm
 
 from sb3_dora.atomic import written_atomically
+from sb3_dora.backends import DEFAULT_THREADS, Backend, Job, Notify, SerialBackend, make_backend
 from sb3_dora.checkpoint import CHECKPOINT_EVERY_MINUTES, CHECKPOINT_EVERY_STEPS
 from sb3_dora.config import default_config_path, load_hyperparams
 
@@ -276,9 +278,13 @@ def read_settings(out: str | os.PathLike) -> dict[str, Any]:
 # ------------------------------------------------------------------------------------------------------ stages
 
 
-def collect_stage(out: Path, settings: dict[str, Any], n_jobs: int = 1, progress_bar: bool = True) -> Path:
+def collect_stage(
+    out: Path, settings: dict[str, Any], n_jobs: int = 1, progress_bar: bool = True, backend: Backend | None = None
+) -> Path:
     """Stage 1: the behaviour data in ``out/data`` (finished tasks are kept and skipped).
 
+    :param n_jobs: tasks collected at once (without ``backend``: in local processes)
+    :param backend: where the tasks run, default ``n_jobs`` local processes
     :return: the data folder
     """
     from sb3_dora.data.collect import collect
@@ -293,6 +299,7 @@ def collect_stage(out: Path, settings: dict[str, Any], n_jobs: int = 1, progress
         seed=0,
         overrides=spec.get("sac"),
         progress_bar=progress_bar,
+        backend=backend,
     )
     return out / "data"
 
@@ -319,6 +326,7 @@ def train_stage(
     seed: int,
     progress_bar: bool = True,
     checkpoint: dict[str, Any] | None = None,
+    on_checkpoint: Callable[[Path], None] | None = None,
 ) -> Path:
     """Stage 2: train one method with one seed on ``out/data`` (skipped when that model exists).
 
@@ -328,6 +336,7 @@ def train_stage(
     logs from where that checkpoint had them. The finished model replaces the checkpoints.
 
     :param checkpoint: ``every_steps`` and ``every_minutes``, overriding the settings' (None for none)
+    :param on_checkpoint: called with the checkpoint's path after each checkpoint is written
     :return: the model's path
     :raises ValueError: if the data has not been collected, or the run has no such method
     """
@@ -352,7 +361,13 @@ def train_stage(
         model.set_logger(resumed_logger(log_path(out, method, seed), model._n_dumps, LOG_FORMATS))
     model.checkpoint_every_steps, model.checkpoint_every_minutes = every["every_steps"], every["every_minutes"]
     remaining = settings["n_timesteps"] - model.num_timesteps
-    model.learn(max(remaining, 0), reset_num_timesteps=False, progress_bar=progress_bar, checkpoint_path=ckpt)
+    model.learn(
+        max(remaining, 0),
+        reset_num_timesteps=False,
+        progress_bar=progress_bar,
+        checkpoint_path=ckpt,
+        on_checkpoint=on_checkpoint,
+    )
     with written_atomically(path) as tmp:
         model.save(tmp)
     ckpt.unlink(missing_ok=True)
@@ -407,6 +422,108 @@ def evaluate_stage(
     _write_csv(trace, trace_path)  # the episodes file last: its presence marks the stage as finished
     _write_csv(episodes, episodes_path)
     return episodes_path, trace_path
+
+
+#: The per-(method, seed) stages, in the order they run.
+RUN_STAGES = ("train", "evaluate")
+
+
+def _stages_job(
+    root: Path,
+    stages: tuple[str, ...],
+    settings: dict[str, Any],
+    method: str,
+    seed: int,
+    progress_bar: bool,
+    checkpoint: dict[str, Any] | None,
+    notify: Notify,
+) -> None:
+    """A backend's job: the stages of one method and seed (a training's checkpoints and logs are sent home as
+    they are written, where the backend runs remotely)."""
+    if "train" in stages:
+        sent = [str(log_path(Path(), method, seed)), *_checkpoint_files(method, seed)]
+        train_stage(root, settings, method, seed, progress_bar, checkpoint, on_checkpoint=lambda _: notify.files(sent))
+    if "evaluate" in stages:
+        evaluate_stage(root, settings, method, seed, progress_bar)
+
+
+def _checkpoint_files(method: str, seed: int) -> list[str]:
+    """:return: a training's checkpoint files relative to the run folder, the previous one first."""
+    from sb3_dora.checkpoint import previous_path
+
+    ckpt = checkpoint_path(Path(), method, seed)
+    return [str(previous_path(ckpt)), str(ckpt)]
+
+
+def stage_jobs(
+    out: Path,
+    settings: dict[str, Any],
+    stages: Sequence[str],
+    progress_bar: bool = False,
+    checkpoint: dict[str, Any] | None = None,
+) -> list[Job]:
+    """The jobs of the per-(method, seed) stages that are not finished yet, one job per method and seed.
+
+    :param stages: ``"train"``, ``"evaluate"`` or both
+    :param progress_bar: each job draws its stages' progress bars
+    :param checkpoint: the trainings' checkpoint frequency (see :func:`train_stage`)
+    :return: the jobs, methods in the settings' order, then seeds
+    """
+    unknown = sorted(set(stages) - set(RUN_STAGES))
+    if unknown:
+        raise ValueError(f"Unknown stages {unknown}: use {', '.join(RUN_STAGES)}.")
+    jobs = []
+    device = settings["dora"].get("device", "auto")
+    for method in settings["methods"]:
+        for seed in settings["seeds"]:
+            model = str(model_path(Path(), method, seed))
+            episodes, trace = (str(p) for p in eval_paths(Path(), method, seed))
+            finished = {"train": out / model, "evaluate": out / episodes}
+            todo = tuple(stage for stage in RUN_STAGES if stage in stages and not finished[stage].is_file())
+            if not todo:
+                continue
+            logs = str(log_path(Path(), method, seed))
+            training = (logs, *_checkpoint_files(method, seed), model) if "train" in todo else ()
+            evaluation = (trace, episodes) if "evaluate" in todo else ()
+            gpus = 1.0 if str(method_settings(settings, method).get("device", device)).startswith("cuda") else 0.0
+            jobs.append(
+                Job(
+                    f"{'+'.join(todo)} {method} seed {seed}",
+                    _stages_job,
+                    args=(todo, settings, method, seed, progress_bar, checkpoint),
+                    reads=("data", logs, *_checkpoint_files(method, seed), model),
+                    writes=training + evaluation,
+                    gpus=gpus,
+                )
+            )
+    return jobs
+
+
+def run_stages(
+    out: Path,
+    settings: dict[str, Any],
+    stages: Sequence[str],
+    backend: Backend | None = None,
+    progress_bar: bool = True,
+    checkpoint: dict[str, Any] | None = None,
+) -> list[tuple[str, int]]:
+    """Train and / or evaluate every method and seed of a run that is not done yet, on a backend.
+
+    :param stages: ``"train"``, ``"evaluate"`` or both (then each job trains, then evaluates)
+    :param backend: where the jobs run (:mod:`sb3_dora.backends`), default serially in this process
+    :param progress_bar: progress bars (per stage serially, one over the jobs in parallel)
+    :param checkpoint: the trainings' checkpoint frequency (see :func:`train_stage`)
+    :return: the (method, seed) pairs that ran
+    """
+    backend = backend or SerialBackend()
+    n_jobs = len(stage_jobs(out, settings, stages))
+    parallel = backend.in_parallel(n_jobs)
+    jobs = stage_jobs(out, settings, stages, progress_bar and not parallel, checkpoint)
+    overall = progress_bar and parallel and n_jobs > 0  # serially, each stage draws its own bars
+    bar = tqdm(total=len(jobs), desc="+".join(stages), unit="run", disable=not overall)
+    with bar:
+        backend.run(out, jobs, bar)
+    return [(job.args[2], job.args[3]) for job in jobs]
 
 
 def _behaviour_policies(data: Path) -> dict[str, Any] | None:
@@ -632,6 +749,10 @@ def run(
     progress_bar: bool = True,
     methods: Sequence[str] | None = None,
     checkpoint: dict[str, Any] | None = None,
+    backend: str = "local",
+    threads: int = DEFAULT_THREADS,
+    ray_address: str | None = None,
+    precision: str | None = None,
 ) -> Path:
     """Collect, train, evaluate and report, reusing whatever stage an earlier run finished (an unfinished
     training goes on from its checkpoint).
@@ -640,23 +761,24 @@ def run(
     :param preset: a preset of the config
     :param env_id: the family id, default the preset's
     :param seeds: training seeds, default the preset's
-    :param n_jobs: collection worker processes
+    :param n_jobs: jobs at once (collection tasks; trainings and evaluations of the methods and seeds)
     :param config: a dora.yml, default the packaged one
     :param progress_bar: progress bars for the long stages
     :param methods: methods of the config's registry, default the preset's
     :param checkpoint: ``every_steps`` / ``every_minutes`` of the trainings' checkpoints, default the preset's
+    :param backend: ``"local"`` (this machine's processes) or ``"ray"`` (:mod:`sb3_dora.backends`)
+    :param threads: torch threads of each training and evaluation (the same value gives the same numbers,
+        whatever the backend and ``n_jobs``)
+    :param ray_address: an existing Ray cluster's address, default a local Ray
+    :param precision: ``"float32"`` or ``"bfloat16"`` for every training (default the config's)
     :return: the report's path
     """
-    settings = resolve_settings(env_id, preset, seeds, config, methods)
+    settings = resolve_settings(env_id, preset, seeds, config, methods, precision)
     check_report_requirements(settings)
+    runner = make_backend(backend, n_jobs, threads, ray_address)  # fails here when Ray is missing
     out = prepare_run(out, settings)
-    collect_stage(out, settings, n_jobs=n_jobs, progress_bar=progress_bar)
-    for method in settings["methods"]:
-        for seed in settings["seeds"]:
-            train_stage(out, settings, method, seed, progress_bar=progress_bar, checkpoint=checkpoint)
-    for method in settings["methods"]:
-        for seed in settings["seeds"]:
-            evaluate_stage(out, settings, method, seed, progress_bar=progress_bar)
+    collect_stage(out, settings, n_jobs=n_jobs, progress_bar=progress_bar, backend=runner)
+    run_stages(out, settings, RUN_STAGES, runner, progress_bar, checkpoint)
     return report_stage(out, settings)
 
 
@@ -671,5 +793,7 @@ __all__ = [
     "report_stage",
     "resolve_settings",
     "run",
+    "run_stages",
+    "stage_jobs",
     "train_stage",
 ]

@@ -135,3 +135,67 @@ def trained_dora(random_collected: Path):
     from sb3_dora import DORA
 
     return DORA(dataset=random_collected, **TINY_DORA).learn(50)
+
+
+#: A DORA config of the test's own: the env's entry and a preset small enough for seconds on a CPU.
+TINY_DORA_YAML = """
+DoraPendulumGravity-v0:
+  n_timesteps: 1000
+  policy: 'MlpPolicy'
+  dataset: data/none
+  beta: 1.0
+  encoder_steps: 1000
+methods:
+  dora: {}
+  escp:
+    policy_kwargs:
+      context_encoder_class: EscpEncoder
+  focal:
+    latent_dim: 4
+    policy_kwargs:
+      context_encoder_class: FocalEncoder
+      context_encoder_kwargs:
+        net_arch: [8]
+  cql:
+    latent_dim: 0
+    policy_kwargs:
+      context_encoder_class: NoContextEncoder
+  oracle:
+    latent_dim: 0
+    observe_task: true
+    policy_kwargs:
+      context_encoder_class: NoContextEncoder
+presets:
+  tiny:
+    env: DoraPendulumGravity-v0
+    seeds: [0, 1]
+    collect:
+      tasks: [0, 9]
+      transitions: 300
+      sac:
+        learning_starts: 100
+        batch_size: 32
+        buffer_size: 1000
+        policy_kwargs:
+          net_arch: [16]
+    dora:
+      n_timesteps: 20
+      encoder_steps: 40
+      encoder_batch_size: 32
+      batch_size: 32
+      cql_n_actions: 2
+      device: cpu
+      policy_kwargs:
+        net_arch: [16]
+    evaluate:
+      protocols: [iid, ns10]
+      n_episodes: 1
+      max_episode_steps: 25
+"""
+
+
+@pytest.fixture(scope="session")
+def tiny_config(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    path = tmp_path_factory.mktemp("config") / "dora.yml"
+    path.write_text(TINY_DORA_YAML)
+    return path

@@ -12,69 +12,6 @@ import pytest
 from sb3_dora import DORA, pipeline
 from sb3_dora.cli import main
 
-#: A DORA config of the test's own: the env's entry and a preset small enough for seconds on a CPU.
-TINY_DORA_YAML = """
-DoraPendulumGravity-v0:
-  n_timesteps: 1000
-  policy: 'MlpPolicy'
-  dataset: data/none
-  beta: 1.0
-  encoder_steps: 1000
-methods:
-  dora: {}
-  escp:
-    policy_kwargs:
-      context_encoder_class: EscpEncoder
-  focal:
-    latent_dim: 4
-    policy_kwargs:
-      context_encoder_class: FocalEncoder
-      context_encoder_kwargs:
-        net_arch: [8]
-  cql:
-    latent_dim: 0
-    policy_kwargs:
-      context_encoder_class: NoContextEncoder
-  oracle:
-    latent_dim: 0
-    observe_task: true
-    policy_kwargs:
-      context_encoder_class: NoContextEncoder
-presets:
-  tiny:
-    env: DoraPendulumGravity-v0
-    seeds: [0, 1]
-    collect:
-      tasks: [0, 9]
-      transitions: 300
-      sac:
-        learning_starts: 100
-        batch_size: 32
-        buffer_size: 1000
-        policy_kwargs:
-          net_arch: [16]
-    dora:
-      n_timesteps: 20
-      encoder_steps: 40
-      encoder_batch_size: 32
-      batch_size: 32
-      cql_n_actions: 2
-      device: cpu
-      policy_kwargs:
-        net_arch: [16]
-    evaluate:
-      protocols: [iid, ns10]
-      n_episodes: 1
-      max_episode_steps: 25
-"""
-
-
-@pytest.fixture(scope="module")
-def tiny_config(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    path = tmp_path_factory.mktemp("config") / "dora.yml"
-    path.write_text(TINY_DORA_YAML)
-    return path
-
 
 @pytest.fixture(scope="module")
 def finished_run(tiny_config: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
@@ -140,7 +77,7 @@ def test_stage_subcommands_and_refused_settings(
     assert "seeds 0)" in (finished_run / "report.md").read_text()
     # Other settings in the same folder are refused, naming what differs.
     other = tiny_config.parent / "other.yml"
-    other.write_text(TINY_DORA_YAML.replace("encoder_steps: 40", "encoder_steps: 41"))
+    other.write_text(tiny_config.read_text().replace("encoder_steps: 40", "encoder_steps: 41"))
     code = main(["run", "--preset", "tiny", "--config", str(other), "--out", str(finished_run)])
     assert code == 1 and "other settings (they differ in: dora)" in capsys.readouterr().err
     # A stage whose input is missing says which command makes it.
@@ -208,7 +145,7 @@ def test_methods_side_by_side(
     assert main([*args, "--methods", "dora,nope"]) == 1
     assert "unknown method(s) nope" in capsys.readouterr().err
     other = tiny_config.parent / "methods.yml"
-    other.write_text(TINY_DORA_YAML.replace("latent_dim: 4", "latent_dim: 5"))
+    other.write_text(tiny_config.read_text().replace("latent_dim: 4", "latent_dim: 5"))
     code = main(["run", "--preset", "tiny", "--config", str(other), "--out", str(run), "--methods", "focal"])
     assert code == 1 and "method focal" in capsys.readouterr().err
     # A stage on the existing run for a method it has not run names the command that adds it.

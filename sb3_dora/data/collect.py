@@ -14,13 +14,9 @@ from __future__ import annotations
 import copy
 import inspect
 import json
-import multiprocessing
 import os
 import shutil
-import signal
-import time
 from collections.abc import Callable, Sequence
-from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -32,6 +28,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from tqdm.auto import tqdm
 
 import nonstationary_envs
+from sb3_dora.backends import Backend, Job, Notify, make_backend, torch_threads
 from sb3_dora.config import default_config_path, load_hyperparams
 from sb3_dora.data.storage import (
     META_FILE,
@@ -166,16 +163,6 @@ def task_seed(seed: int, task: int) -> int:
     return int(np.random.SeedSequence([int(seed), int(task)]).generate_state(1)[0] % (2**31))
 
 
-@contextmanager
-def _torch_threads(n: int):
-    previous = torch.get_num_threads()
-    torch.set_num_threads(n)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(previous)
-
-
 def collect_task(
     env_id: str,
     task: int,
@@ -202,7 +189,7 @@ def collect_task(
     env_kwargs = {"split": "train", "task": int(task)}
     recorder = TransitionRecorder(gym.make(env_id, **env_kwargs), n_transitions)
     run_seed = task_seed(seed, task)
-    with _torch_threads(1):
+    with torch_threads(1):  # the data do not depend on the backend
         model = SAC(policy, recorder, seed=run_seed, verbose=0, **sac_kwargs)
         callback = _ReportProgress(report) if report is not None else None
         model.learn(total_timesteps=n_transitions, callback=callback, progress_bar=False)
@@ -267,13 +254,8 @@ def _check_finished(folder: Path, env_id: str, n_transitions: int, seed: int, hy
         )
 
 
-def _worker_init() -> None:
-    torch.set_num_threads(1)
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides what an interrupt does
-
-
-def _worker(queue: Any, kwargs: dict[str, Any]) -> str:
-    return str(collect_task(report=lambda n: queue.put(n), **kwargs))
+def _collect_job(root: Path, kwargs: dict[str, Any], notify: Notify) -> None:
+    collect_task(out=root, report=notify.progress, **kwargs)
 
 
 def collect(
@@ -287,6 +269,7 @@ def collect(
     config: str | os.PathLike | None = None,
     overrides: dict[str, Any] | None = None,
     progress_bar: bool = True,
+    backend: Backend | None = None,
 ) -> list[Path]:
     """Collect one offline dataset per training task (``sb3-dora collect``).
 
@@ -300,6 +283,7 @@ def collect(
     :param config: an rl-zoo SAC config, default the packaged ``zoo_configs/sac.yml``
     :param overrides: entries replacing the config's (e.g. a preset's smaller ``policy_kwargs``)
     :param progress_bar: show a progress bar over all transitions
+    :param backend: where the tasks run (:mod:`sb3_dora.backends`), default ``n_jobs`` local processes
     :return: the folders of all requested tasks (collected now or before)
     :raises ValueError: for bad arguments; :class:`DatasetError` when ``out`` holds other data
     """
@@ -332,15 +316,14 @@ def collect(
     if not todo:
         return list(folders.values())
 
+    kwargs = dict(env_id=env_id, n_transitions=n_transitions, seed=seed, hyperparams=hyperparams, storage=storage)
     jobs = [
-        dict(
-            env_id=env_id,
-            task=k,
-            out=str(out),
-            n_transitions=n_transitions,
-            seed=seed,
-            hyperparams=hyperparams,
-            storage=storage,
+        Job(
+            f"collect task {k}",
+            _collect_job,
+            args=({**kwargs, "task": k},),
+            writes=(task_dir_name(k),),
+            units=n_transitions,
         )
         for k in todo
     ]
@@ -352,35 +335,5 @@ def collect(
         smoothing=0.05,
     )
     with bar:
-        if int(n_jobs) == 1:
-            for job in jobs:
-                collect_task(report=bar.update, **job)
-        else:
-            _run_in_workers(jobs, min(int(n_jobs), len(jobs)), bar)
+        (backend or make_backend("local", min(int(n_jobs), len(jobs)))).run(out, jobs, bar)
     return list(folders.values())
-
-
-def _run_in_workers(jobs: list[dict[str, Any]], n_jobs: int, bar: tqdm) -> None:
-    # spawn, not fork: a forked torch or MuJoCo can hang; one process per task keeps runs independent.
-    context = multiprocessing.get_context("spawn")
-    with context.Manager() as manager:
-        queue = manager.Queue()
-        pool = context.Pool(n_jobs, initializer=_worker_init, maxtasksperchild=1)
-        try:
-            results = [pool.apply_async(_worker, (queue, job)) for job in jobs]
-            while not all(r.ready() for r in results):
-                time.sleep(0.2)
-                while not queue.empty():
-                    bar.update(queue.get())
-            for r in results:
-                r.get()  # re-raises a worker's error here
-            while not queue.empty():
-                bar.update(queue.get())
-            pool.close()
-        except BaseException:
-            # Interrupted or failed: stop every worker now. Their unfinished tasks were never renamed into
-            # place; the next run removes their temporary folders and collects them again.
-            pool.terminate()
-            raise
-        finally:
-            pool.join()

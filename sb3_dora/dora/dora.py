@@ -25,8 +25,9 @@ import io
 import math
 import os
 import time
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from contextlib import nullcontext
+from pathlib import Path
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
@@ -348,6 +349,7 @@ class DORA(BaseAlgorithm):
         reset_num_timesteps: bool = True,
         progress_bar: bool = False,
         checkpoint_path: str | os.PathLike | None = None,
+        on_checkpoint: Callable[[Path], None] | None = None,
     ) -> SelfDORA:
         """Train the encoder (once, ``encoder_steps``), freeze it, label the data, then run CQL.
 
@@ -365,6 +367,7 @@ class DORA(BaseAlgorithm):
         :param checkpoint_path: write checkpoints of both stages to this ``.zip`` every
             ``checkpoint_every_steps`` gradient steps or ``checkpoint_every_minutes``, at the end of the encoder
             stage, and on Ctrl-C or SIGTERM, which then stop the training (:mod:`sb3_dora.checkpoint`)
+        :param on_checkpoint: called with the checkpoint's path after each checkpoint is written
         :return: the trained model
         :raises ValueError: without a dataset; FloatingPointError when a loss becomes NaN or infinite;
             :class:`~sb3_dora.checkpoint.TrainingInterrupted` after Ctrl-C or SIGTERM with a checkpoint path
@@ -375,7 +378,7 @@ class DORA(BaseAlgorithm):
             total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar
         )
         self._restore_random_state()
-        checkpointer = self._checkpointer(checkpoint_path)
+        checkpointer = self._checkpointer(checkpoint_path, on_checkpoint)
         with checkpointer if checkpointer is not None else nullcontext():
             callback.on_training_start(locals(), globals())
             if not self.encoder_trained:
@@ -407,10 +410,12 @@ class DORA(BaseAlgorithm):
         """Mixed precision of the forward passes: bfloat16 matmuls with ``precision="bfloat16"``, else a no-op."""
         return th.autocast(self.device.type, dtype=th.bfloat16, enabled=self.precision == "bfloat16")
 
-    def _checkpointer(self, path: str | os.PathLike | None) -> Checkpointer | None:
+    def _checkpointer(
+        self, path: str | os.PathLike | None, on_write: Callable[[Path], None] | None = None
+    ) -> Checkpointer | None:
         if path is None:
             return None
-        return Checkpointer(path, self.save, self.checkpoint_every_steps, self.checkpoint_every_minutes)
+        return Checkpointer(path, self.save, self.checkpoint_every_steps, self.checkpoint_every_minutes, on_write)
 
     def _accumulate(self, logs: dict[str, th.Tensor]) -> None:
         """Add one step's logs to the sums of the next dump (kept in the model, so a checkpoint carries them)."""
