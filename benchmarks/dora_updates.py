@@ -6,15 +6,19 @@ every network) are counted by ``torch.utils.flop_counter``; the peak is a large 
 same run. A second table gives the encoder updates per second of every method of ``zoo_configs/dora.yml``'s
 registry that has an encoder (batch 256, H = 8; CORRO's CVAE fitted for one epoch first, not timed).
 
-    python benchmarks/dora_updates.py [--device cpu] [--seconds 10] [--precisions float32,bfloat16]
+    python benchmarks/dora_updates.py [--device cpu] [--seconds 10] [--precisions float32,bfloat16] [--compile]
+        [--threads N]
 
-Each precision's rates are set against that precision's matmul peak, measured in the same run.
+Each precision's rates are set against that precision's matmul peak, measured in the same run. ``--compile``
+adds a row per preset and precision with ``DORA(torch_compile=True)`` (the critics compiled), and the seconds
+its first three steps took (the compilation).
 """
 
 from __future__ import annotations
 
 import argparse
 import time
+import warnings
 
 import gymnasium as gym
 import numpy as np
@@ -103,7 +107,13 @@ def main() -> None:
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--seconds", type=float, default=10.0)
     parser.add_argument("--precisions", default="float32,bfloat16", help="comma-separated: float32, bfloat16")
+    parser.add_argument("--compile", action="store_true", help="also time DORA(torch_compile=True)")
+    parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     args = parser.parse_args()
+    # The FLOP counter's global module hooks make torch.compile warn that they fire twice; they count once.
+    warnings.filterwarnings("ignore", message=r"Using `torch.compile\(module\)` when there are global hooks")
+    if args.threads is not None:
+        th.set_num_threads(args.threads)
     device = th.device(args.device)
     sync = th.cuda.synchronize if device.type == "cuda" else (lambda: None)
     data = synthetic_dataset()
@@ -114,31 +124,46 @@ def main() -> None:
     for precision, peak in peaks.items():
         print(f"{precision} matmul 2048^3: {peak:.1f} GFLOP/s")
     print(
-        f"{'preset':<7} {'precision':<9} {'encoder upd/s':>13} {'CQL upd/s':>10} {'CQL GFLOP/upd':>14}"
-        f" {'CQL GFLOP/s':>12} {'of peak':>8}"
+        f"{'preset':<7} {'precision':<9} {'compile':>7} {'encoder upd/s':>13} {'CQL upd/s':>10} {'CQL GFLOP/upd':>14}"
+        f" {'CQL GFLOP/s':>12} {'of peak':>8} {'compile s':>9}"
     )
     for name, preset in PRESETS.items():
         for precision in precisions:
-            model = DORA(dataset=data, encoder_steps=0, device=device, seed=0, precision=precision, **preset)
-            model.policy.context_encoder.setup_tasks(data.n_tasks)
+            for compiled in (False, True) if args.compile else (False,):
+                model = DORA(
+                    dataset=data,
+                    encoder_steps=0,
+                    device=device,
+                    seed=0,
+                    precision=precision,
+                    torch_compile=compiled,
+                    **preset,
+                )
+                model.policy.context_encoder.setup_tasks(data.n_tasks)
 
-            def step(model=model) -> None:
-                with model._autocast():
-                    encoder_step(model, data, device)
+                def step(model=model) -> None:
+                    with model._autocast():
+                        encoder_step(model, data, device)
 
-            encoder_rate = rate(step, args.seconds, sync)
-            model.train_encoder(0)
-            labels = model._label_transitions()
-            counter = FlopCounterMode(display=False)
-            with counter:
-                model._cql_step(labels)
-            flops = counter.get_total_flops()
-            cql_rate = rate(lambda model=model, labels=labels: model._cql_step(labels), args.seconds, sync)
-            achieved = flops * cql_rate / 1e9
-            print(
-                f"{name:<7} {precision:<9} {encoder_rate:>13.0f} {cql_rate:>10.1f} {flops / 1e9:>14.3f} "
-                f"{achieved:>12.1f} {achieved / peaks[precision]:>8.0%}"
-            )
+                encoder_rate = rate(step, args.seconds, sync)
+                model.train_encoder(0)
+                labels = model._label_transitions()
+                start = time.perf_counter()
+                for _ in range(3):  # a compiled model compiles here (the critic's shapes and grad modes)
+                    model._cql_step(labels)
+                sync()
+                warm_up = time.perf_counter() - start
+                counter = FlopCounterMode(display=False)
+                with counter:
+                    model._cql_step(labels)
+                flops = counter.get_total_flops()
+                cql_rate = rate(lambda model=model, labels=labels: model._cql_step(labels), args.seconds, sync)
+                achieved = flops * cql_rate / 1e9
+                print(
+                    f"{name:<7} {precision:<9} {'yes' if compiled else 'no':>7} {encoder_rate:>13.0f} "
+                    f"{cql_rate:>10.1f} {flops / 1e9:>14.3f} {achieved:>12.1f} {achieved / peaks[precision]:>8.0%} "
+                    f"{warm_up if compiled else float('nan'):>9.1f}"
+                )
     method_encoder_rates(data, device, args.seconds, sync)
 
 

@@ -198,10 +198,18 @@ class NaNAfterThreeSteps(MeanPoolEncoder):
         return loss, logs
 
 
-def test_a_nan_loss_stops_training(random_collected: Path) -> None:
+def test_a_nan_loss_stops_training(random_collected: Path, tmp_path: Path) -> None:
     kwargs = {**TINY_DORA, "policy_kwargs": dict(net_arch=[16], context_encoder_class=NaNAfterThreeSteps)}
-    with pytest.raises(FloatingPointError, match=r"encoder step 3: the loss became non-finite .*regression_loss"):
-        DORA(dataset=random_collected, **kwargs).learn(5)
+    # Found at the first dump after it (dumps at steps 2 and 4), naming the interval and the values.
+    NaNAfterThreeSteps.calls = 0
+    with pytest.raises(FloatingPointError, match=r"encoder steps 3-4: the loss became non-finite \(loss, regression"):
+        DORA(dataset=random_collected, **kwargs).learn(5, log_interval=2)
+    # A checkpoint due after step 3 is not written from it: the last good one stays.
+    NaNAfterThreeSteps.calls = 0
+    model = DORA(dataset=random_collected, checkpoint_every_steps=1, **kwargs)
+    with pytest.raises(FloatingPointError, match=r"encoder step 3: the loss became non-finite"):
+        model.learn(5, log_interval=2, checkpoint_path=tmp_path / "ckpt.zip")
+    assert DORA.load(tmp_path / "ckpt.zip").encoder_steps_done == 2
 
 
 def test_missing_dataset_is_a_clear_error(trained_dora: DORA, tmp_path: Path) -> None:
@@ -325,3 +333,16 @@ def test_bfloat16_changes_the_matmuls_only(random_collected: Path) -> None:
     th.testing.assert_close(z["bfloat16"], z["float32"], atol=0.05, rtol=0.05)
     with pytest.raises(ValueError, match="Unknown precision 'float16'"):
         DORA(dataset=random_collected, precision="float16")
+
+
+def test_compiled_critics_train_as_the_eager_ones(random_collected: Path) -> None:
+    kwargs = {**TINY_DORA, "encoder_steps": 5, "policy_kwargs": dict(net_arch=[8])}
+    runs = []
+    for torch_compile in (False, True):
+        model = DORA(dataset=random_collected, torch_compile=torch_compile, **kwargs)
+        model.train_encoder(5)
+        labels = model._label_transitions()
+        runs.append([model._cql_step(labels) for _ in range(3)])
+    for eager, compiled in zip(*runs, strict=True):
+        for key in ("critic_loss", "actor_loss", "cql_penalty"):
+            assert float(compiled[key]) == pytest.approx(float(eager[key]), rel=1e-4, abs=1e-5), key

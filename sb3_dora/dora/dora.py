@@ -124,6 +124,9 @@ class DORA(BaseAlgorithm):
         (``torch.autocast``): the matmul-heavy forward passes (and so their backward passes) in bfloat16; the
         master weights, optimizer states, losses, logsumexp, log-probabilities, task means and targets in
         float32. Prediction and the labelling of the data always run in float32, and a saved model is float32.
+    :param torch_compile: ``torch.compile`` the critics' forward passes in the CQL stage, where it spends most of
+        its time (fused elementwise kernels around the matmuls; compiling costs tens of seconds at the first
+        steps, see benchmarks/RESULTS.md for when it pays). Prediction is never compiled.
     :param observe_task: train and act on observations with the true task parameter ``u`` appended (the
         ``oracle`` reference row, with ``latent_dim=0`` and :class:`~sb3_dora.encoders.NoContextEncoder`): the
         dataset's observations get their task's ``u``, and evaluation makes its envs with ``observe_task=True``
@@ -169,6 +172,7 @@ class DORA(BaseAlgorithm):
         authors_cql_logsumexp: bool = False,
         observe_task: bool = False,
         precision: str = "float32",
+        torch_compile: bool = False,
         checkpoint_every_steps: int | None = CHECKPOINT_EVERY_STEPS,
         checkpoint_every_minutes: float | None = CHECKPOINT_EVERY_MINUTES,
         policy_kwargs: dict[str, Any] | None = None,
@@ -216,6 +220,8 @@ class DORA(BaseAlgorithm):
         if precision not in PRECISIONS:
             raise ValueError(f"Unknown precision {precision!r}: use one of {', '.join(PRECISIONS)}.")
         self.precision = precision
+        self.torch_compile = bool(torch_compile)
+        self._compiled_critics: tuple[Any, Any] | None = None
         self.checkpoint_every_steps = checkpoint_every_steps
         self.checkpoint_every_minutes = checkpoint_every_minutes
         self.encoder_trained = False
@@ -265,6 +271,7 @@ class DORA(BaseAlgorithm):
         self._labels = None
 
     def _setup_model(self) -> None:
+        self._compiled_critics = None  # compiled again around the new networks
         self.set_random_seed(self.seed)
         self._rng = np.random.default_rng(self.seed)
         policy_kwargs = dict(self.policy_kwargs)
@@ -300,7 +307,7 @@ class DORA(BaseAlgorithm):
         self._target_entropy = -float(act_dim) if self.target_entropy == "auto" else float(self.target_entropy)
 
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "dataset", "_labels", "_rng"]
+        return [*super()._excluded_save_params(), "dataset", "_labels", "_rng", "_compiled_critics"]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         optimizers = ["actor_optimizer", "critic_optimizer", "ent_coef_optimizer"]
@@ -415,15 +422,39 @@ class DORA(BaseAlgorithm):
     ) -> Checkpointer | None:
         if path is None:
             return None
-        return Checkpointer(path, self.save, self.checkpoint_every_steps, self.checkpoint_every_minutes, on_write)
+        return Checkpointer(
+            path, self._checked_save, self.checkpoint_every_steps, self.checkpoint_every_minutes, on_write
+        )
 
     def _accumulate(self, logs: dict[str, th.Tensor]) -> None:
-        """Add one step's logs to the sums of the next dump (kept in the model, so a checkpoint carries them)."""
+        """Add one step's logs to the sums of the next dump (kept in the model, so a checkpoint carries them).
+
+        No value is read back here: a per-step check would wait for the device at every step. A non-finite
+        loss makes its sum non-finite, and the sums are checked before anything is written from them (each
+        dump, each checkpoint, the end of each stage).
+        """
         for key, value in logs.items():
             self._log_sums[key] = self._log_sums.get(key, 0.0) + value
         self._log_count += 1
 
+    def _check_finite(self, stage: str, step: int) -> None:
+        """:raises FloatingPointError: naming the steps and values, when a loss since the last dump was NaN or
+        infinite."""
+        if not self._log_sums:
+            return
+        values = th.stack([th.as_tensor(v).reshape(()) for v in self._log_sums.values()])
+        if bool(th.isfinite(values).all()):
+            return
+        bad = {k: float(v) for k, v in self._log_sums.items() if not math.isfinite(float(v))}
+        first = step - self._log_count + 1
+        steps = f"step {step}" if first == step else f"steps {first}-{step}"
+        raise FloatingPointError(
+            f"{stage} {steps}: the loss became non-finite ({', '.join(bad)}); lower the learning rate or check "
+            "the data."
+        )
+
     def _dump(self, prefix: str, step: int | None = None) -> None:
+        self._check_finite("encoder" if prefix == "encoder" else "CQL", self.num_timesteps if step is None else step)
         for key, total in self._log_sums.items():
             self.logger.record(f"{prefix}/{key}", float(total) / self._log_count)
         self.logger.record(f"{prefix}/n_updates", self._n_updates if prefix == "train" else step)
@@ -431,14 +462,13 @@ class DORA(BaseAlgorithm):
         self._log_sums, self._log_count = {}, 0
         self._n_dumps += 1
 
-    @staticmethod
-    def _check_finite(logs: dict[str, th.Tensor], stage: str, step: int) -> None:
-        values = th.stack([v.reshape(()) for v in logs.values()])
-        if not bool(th.isfinite(values).all()):
-            bad = {k: float(v) for k, v in logs.items() if not math.isfinite(float(v))}
-            raise FloatingPointError(
-                f"{stage} step {step}: the loss became non-finite ({bad}); lower the learning rate or check the data."
-            )
+    def _checked_save(self, path: Path) -> None:
+        """A checkpoint: never one of a model whose losses went non-finite since the last dump."""
+        if self.encoder_trained:
+            self._check_finite("CQL", self.num_timesteps)
+        else:
+            self._check_finite("encoder", self.encoder_steps_done)
+        self.save(path)
 
     def train_encoder(
         self,
@@ -482,14 +512,13 @@ class DORA(BaseAlgorithm):
                 loss, logs = encoder.representation_loss(
                     th.as_tensor(windows, device=self.device), th.as_tensor(task_ids, device=self.device)
                 )
-            self._check_finite({"loss": loss.detach(), **logs}, "encoder", step)
             self.encoder_optimizer.zero_grad(set_to_none=True)
             loss.backward()
             if self.encoder_max_grad_norm is not None:
                 th.nn.utils.clip_grad_norm_(encoder.parameters(), self.encoder_max_grad_norm)
             self.encoder_optimizer.step()
             self.encoder_steps_done = step
-            self._accumulate(logs)
+            self._accumulate({"loss": loss.detach(), **logs})
             bar.update(1)
             if (log_interval > 0 and step % log_interval == 0) or step == steps:
                 self._dump("encoder", step=step)
@@ -596,6 +625,15 @@ class DORA(BaseAlgorithm):
             )
         return labels
 
+    def _critics(self) -> tuple[Any, Any]:
+        """The critic and its target as the CQL step calls them: compiled with ``torch_compile`` (once)."""
+        if self._compiled_critics is None:
+            critic, target = self.policy.critic, self.policy.critic_target
+            self._compiled_critics = (
+                (th.compile(critic), th.compile(target)) if self.torch_compile else (critic, target)
+            )
+        return self._compiled_critics
+
     def _critic_context(self, labels: dict[str, th.Tensor], idx: th.Tensor, key: str) -> th.Tensor:
         if self.critic_task_mean_noise is None:
             return labels[key][idx]
@@ -605,6 +643,7 @@ class DORA(BaseAlgorithm):
     def _cql_step(self, labels: dict[str, th.Tensor]) -> dict[str, th.Tensor]:
         """Stage 2: one gradient step of contextual CQL (SPEC 5) on a batch of labelled transitions."""
         policy, n_act = self.policy, self.cql_n_actions
+        critic, critic_target = self._critics()
         idx = th.as_tensor(self._rng.integers(len(self.dataset), size=self.batch_size), device=self.device)
         obs, actions = labels["observations"][idx], labels["actions"][idx]
         rewards, next_obs = labels["rewards"][idx], labels["next_observations"][idx]
@@ -619,7 +658,7 @@ class DORA(BaseAlgorithm):
         policy.critic.requires_grad_(False)
         with self._autocast():  # forward passes only: the networks return float32, the losses are float32
             pi_actions, pi_log_prob = policy.actor.sample(actor_in)
-            q_pi = policy.critic(th.cat([critic_ctx, pi_actions], dim=-1)).min(dim=0).values
+            q_pi = critic(th.cat([critic_ctx, pi_actions], dim=-1)).min(dim=0).values
         policy.critic.requires_grad_(True)
         actor_loss = (ent_coef * pi_log_prob - q_pi).mean()
         self.actor_optimizer.zero_grad(set_to_none=True)
@@ -635,7 +674,7 @@ class DORA(BaseAlgorithm):
         with th.no_grad(), self._autocast():
             # Deterministic backup: y = r + gamma (1 - d) min_k Q'_k(s', z', a'), a' ~ pi(.|s', z'), no entropy term.
             next_actions = policy.actor.sample(next_actor_in)[0]
-            next_q = policy.critic_target(th.cat([next_critic_ctx, next_actions], dim=-1)).min(dim=0).values
+            next_q = critic_target(th.cat([next_critic_ctx, next_actions], dim=-1)).min(dim=0).values
             target_q = rewards + self.gamma * not_done * next_q
             # Actions for the CQL penalty, each with its log-density for importance weighting:
             # uniform on [-1, 1]^|A|, and n_act samples of the (updated) policy at s and at s'.
@@ -651,7 +690,7 @@ class DORA(BaseAlgorithm):
         all_actions = th.cat([actions.unsqueeze(0), sampled])  # (1 + 3n, B, |A|)
         ctx = critic_ctx.unsqueeze(0).expand(all_actions.shape[0], -1, -1)
         with self._autocast():
-            q_all = policy.critic(th.cat([ctx, all_actions], dim=-1).reshape(-1, critic_ctx.shape[-1] + act_dim))
+            q_all = critic(th.cat([ctx, all_actions], dim=-1).reshape(-1, critic_ctx.shape[-1] + act_dim))
         q_all = q_all.view(policy.n_critics, 1 + 3 * n_act, self.batch_size)
         q_data = q_all[:, 0]  # (n_critics, B)
         td_loss = (q_data - target_q).square().mean(dim=-1).sum()
@@ -677,7 +716,6 @@ class DORA(BaseAlgorithm):
             "ent_coef_loss": ent_coef_loss.detach(),
             "q_data": q_data.detach().mean(),
         }
-        self._check_finite(logs, "CQL", self.num_timesteps + 1)
         return logs
 
     # ------------------------------------------------------------------------------------------ prediction
