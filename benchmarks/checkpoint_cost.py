@@ -37,7 +37,7 @@ def main() -> None:
         model = DORA(dataset=data, encoder_steps=0, device="cpu", seed=0, **preset)
         model.train_encoder(0)
         labels = model._label_transitions()
-        cql_rate = rate(lambda model=model, labels=labels: model._cql_step(labels), args.seconds, lambda: None)
+        cql_rate = rate(lambda model=model, labels=labels: model._offline_step(labels), args.seconds, lambda: None)
         with tempfile.TemporaryDirectory() as folder:
             checkpointer = Checkpointer(Path(folder) / "ckpt.zip", model.save)
             times = []

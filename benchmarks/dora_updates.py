@@ -150,14 +150,14 @@ def main() -> None:
                 labels = model._label_transitions()
                 start = time.perf_counter()
                 for _ in range(3):  # a compiled model compiles here (the critic's shapes and grad modes)
-                    model._cql_step(labels)
+                    model._offline_step(labels)
                 sync()
                 warm_up = time.perf_counter() - start
                 counter = FlopCounterMode(display=False)
                 with counter:
-                    model._cql_step(labels)
+                    model._offline_step(labels)
                 flops = counter.get_total_flops()
-                cql_rate = rate(lambda model=model, labels=labels: model._cql_step(labels), args.seconds, sync)
+                cql_rate = rate(lambda model=model, labels=labels: model._offline_step(labels), args.seconds, sync)
                 achieved = flops * cql_rate / 1e9
                 print(
                     f"{name:<7} {precision:<9} {'yes' if compiled else 'no':>7} {encoder_rate:>13.0f} "

@@ -342,7 +342,7 @@ def test_compiled_critics_train_as_the_eager_ones(random_collected: Path) -> Non
         model = DORA(dataset=random_collected, torch_compile=torch_compile, **kwargs)
         model.train_encoder(5)
         labels = model._label_transitions()
-        runs.append([model._cql_step(labels) for _ in range(3)])
+        runs.append([model._offline_step(labels) for _ in range(3)])
     for eager, compiled in zip(*runs, strict=True):
         for key in ("critic_loss", "actor_loss", "cql_penalty"):
             assert float(compiled[key]) == pytest.approx(float(eager[key]), rel=1e-4, abs=1e-5), key

@@ -162,7 +162,7 @@ def test_an_interrupted_training_goes_on_from_its_checkpoint(
 
     run = tmp_path / "resumed"
     shutil.copytree(finished_run, run, ignore=shutil.ignore_patterns("models", "logs", "eval"))
-    original, calls = DORA._cql_step, []
+    original, calls = DORA._offline_step, []
 
     def interrupted_at_13(self, labels):
         calls.append(1)
@@ -170,12 +170,12 @@ def test_an_interrupted_training_goes_on_from_its_checkpoint(
             raise TrainingInterrupted("simulated", run / "none")
         return original(self, labels)
 
-    monkeypatch.setattr(DORA, "_cql_step", interrupted_at_13)
+    monkeypatch.setattr(DORA, "_offline_step", interrupted_at_13)
     args = ["train", "--out", str(run), "--seeds", "0", "--checkpoint-every-steps", "5", "--no-progress"]
     assert main(args) == 130
     checkpoint = run / "models" / "dora" / "seed_0.checkpoint.zip"
     assert DORA.load(checkpoint).num_timesteps == 10 and not (run / "models" / "dora" / "seed_0.zip").exists()
-    monkeypatch.setattr(DORA, "_cql_step", original)
+    monkeypatch.setattr(DORA, "_offline_step", original)
     assert main(args) == 0
     assert not checkpoint.exists() and not (run / "models" / "dora" / "seed_0.checkpoint.prev.zip").exists()
     resumed = DORA.load(run / "models" / "dora" / "seed_0.zip").policy.state_dict()

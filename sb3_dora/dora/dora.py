@@ -6,17 +6,8 @@ Training is offline and in two stages (paper, Algorithm 1):
    uniformly within it) with its representation loss, ``L_dist + beta * L_debias`` for :class:`DoraEncoder`;
 2. the encoder is frozen, every transition is labelled once with ``z_t`` (window ending at ``s_t``) and
    ``z_{t+1}`` (window ending at ``s_{t+1}``) in one batched pass, and ``total_timesteps`` gradient steps of
-   contextual CQL train the actor on ``[s, z]`` and the critics on ``[s, z, a]``.
-
-Contextual CQL follows SPEC 5 (the hyperparameters of OfflineRL-Kit's CQL) and reads top to bottom in
-:meth:`DORA._cql_step`. Where it differs from OfflineRL-Kit:
-
-- the CQL penalty's logsumexp runs over all ``3 * cql_n_actions`` sampled actions of each state (random, current
-  policy at ``s``, current policy at ``s'``); OfflineRL-Kit's, as the DORA authors ran it, covers 3 values;
-- the twin critics are one fused network (a batched matmul per layer) and the ``cql_n_actions`` policy samples
-  share one actor forward pass per state: the same maths, fewer passes;
-- the critics' parameters are frozen during the actor's backward pass (OfflineRL-Kit computes and discards
-  those gradients).
+   the offline learner train the actor on ``[s, z]`` and the critics on ``[s, z, a]``: contextual CQL by
+   default (the paper's), each learner one module of :mod:`sb3_dora.learners` (``DORA(learner=...)``).
 """
 
 from __future__ import annotations
@@ -37,7 +28,7 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList, ConvertCallback
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback
-from stable_baselines3.common.utils import configure_logger, polyak_update
+from stable_baselines3.common.utils import configure_logger
 from tqdm.auto import tqdm
 
 from sb3_dora.checkpoint import CHECKPOINT_EVERY_MINUTES, CHECKPOINT_EVERY_STEPS, Checkpointer
@@ -45,6 +36,7 @@ from sb3_dora.data.dataset import MultiTaskDataset
 from sb3_dora.dora.policies import DoraPolicy, DoraState
 from sb3_dora.encoders.base import resolve_encoder_class
 from sb3_dora.encoders.dora import DoraEncoder
+from sb3_dora.learners import Batch, make_learner
 
 SelfDORA = TypeVar("SelfDORA", bound="DORA")
 
@@ -120,6 +112,9 @@ class DORA(BaseAlgorithm):
         (None: none by count)
     :param checkpoint_every_minutes: with ``learn(checkpoint_path=...)``, minutes between two checkpoints
         (None: none by time)
+    :param learner: the offline learner of stage 2, a name of :data:`sb3_dora.learners.LEARNERS`: ``"cql"``
+        (the paper's, default)
+    :param learner_kwargs: the learner's own hyperparameters (CQL has none beyond this class's ``cql_*``)
     :param precision: ``"float32"`` or ``"bfloat16"``: mixed precision of both training stages on CPU and CUDA
         (``torch.autocast``): the matmul-heavy forward passes (and so their backward passes) in bfloat16; the
         master weights, optimizer states, losses, logsumexp, log-probabilities, task means and targets in
@@ -171,6 +166,8 @@ class DORA(BaseAlgorithm):
         authors_growing_buffer: bool = False,
         authors_cql_logsumexp: bool = False,
         observe_task: bool = False,
+        learner: str = "cql",
+        learner_kwargs: dict[str, Any] | None = None,
         precision: str = "float32",
         torch_compile: bool = False,
         checkpoint_every_steps: int | None = CHECKPOINT_EVERY_STEPS,
@@ -217,6 +214,9 @@ class DORA(BaseAlgorithm):
         self.authors_growing_buffer = bool(authors_growing_buffer)
         self.authors_cql_logsumexp = bool(authors_cql_logsumexp)
         self.observe_task = bool(observe_task)
+        self.learner = learner
+        self.learner_kwargs = dict(learner_kwargs or {})
+        self._learner = make_learner(self.learner, self.learner_kwargs)  # bad names fail here, before any work
         if precision not in PRECISIONS:
             raise ValueError(f"Unknown precision {precision!r}: use one of {', '.join(PRECISIONS)}.")
         self.precision = precision
@@ -272,6 +272,7 @@ class DORA(BaseAlgorithm):
 
     def _setup_model(self) -> None:
         self._compiled_critics = None  # compiled again around the new networks
+        self._learner = make_learner(self.learner, self.learner_kwargs)
         self.set_random_seed(self.seed)
         self._rng = np.random.default_rng(self.seed)
         policy_kwargs = dict(self.policy_kwargs)
@@ -287,6 +288,13 @@ class DORA(BaseAlgorithm):
             ):
                 encoder_kwargs.setdefault(key, value)
             policy_kwargs["context_encoder_kwargs"] = encoder_kwargs
+        for key, value in self._learner.policy_kwargs().items():  # EDAC's ensemble size
+            if key in policy_kwargs and policy_kwargs[key] != value:
+                raise ValueError(
+                    f"policy_kwargs {key}={policy_kwargs[key]!r} contradicts learner {self.learner!r}'s {value!r}: "
+                    f"set it in learner_kwargs only."
+                )
+            policy_kwargs[key] = value
         self.policy = self.policy_class(
             self.observation_space,
             self.action_space,
@@ -294,6 +302,7 @@ class DORA(BaseAlgorithm):
             latent_dim=self.latent_dim,
             **policy_kwargs,
         ).to(self.device)
+        self._learner.init_networks(self)  # a loaded model's weights then replace these
         if self.encoder_trained:  # a loaded model: its encoder stays frozen
             self.policy.context_encoder.requires_grad_(False)
         encoder_parameters = list(self.policy.context_encoder.parameters())
@@ -307,7 +316,7 @@ class DORA(BaseAlgorithm):
         self._target_entropy = -float(act_dim) if self.target_entropy == "auto" else float(self.target_entropy)
 
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "dataset", "_labels", "_rng", "_compiled_critics"]
+        return [*super()._excluded_save_params(), "dataset", "_labels", "_rng", "_compiled_critics", "_learner"]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         optimizers = ["actor_optimizer", "critic_optimizer", "ent_coef_optimizer"]
@@ -397,7 +406,7 @@ class DORA(BaseAlgorithm):
             if self._labels is None:
                 self._labels = self._label_transitions()
             while self.num_timesteps < total_timesteps:
-                logs = self._cql_step(self._labels)
+                logs = self._offline_step(self._labels)
                 self.num_timesteps += 1
                 self._n_updates += 1
                 self._accumulate(logs)
@@ -640,83 +649,23 @@ class DORA(BaseAlgorithm):
         mean = labels["task_mean_z"][labels["task_ids"][idx]]
         return mean + self.critic_task_mean_noise * th.randn_like(mean)
 
-    def _cql_step(self, labels: dict[str, th.Tensor]) -> dict[str, th.Tensor]:
-        """Stage 2: one gradient step of contextual CQL (SPEC 5) on a batch of labelled transitions."""
-        policy, n_act = self.policy, self.cql_n_actions
-        critic, critic_target = self._critics()
+    def _sample_batch(self, labels: dict[str, th.Tensor]) -> Batch:
+        """``batch_size`` labelled transitions drawn uniformly from all tasks' data."""
         idx = th.as_tensor(self._rng.integers(len(self.dataset), size=self.batch_size), device=self.device)
-        obs, actions = labels["observations"][idx], labels["actions"][idx]
-        rewards, next_obs = labels["rewards"][idx], labels["next_observations"][idx]
-        not_done = 1.0 - labels["terminated"][idx]
-        actor_in = th.cat([obs, labels["z"][idx]], dim=-1)  # [s, z]
-        next_actor_in = th.cat([next_obs, labels["z_next"][idx]], dim=-1)  # [s', z']
-        critic_ctx = th.cat([obs, self._critic_context(labels, idx, "z")], dim=-1)
-        next_critic_ctx = th.cat([next_obs, self._critic_context(labels, idx, "z_next")], dim=-1)
+        obs, next_obs = labels["observations"][idx], labels["next_observations"][idx]
+        return Batch(
+            actor_in=th.cat([obs, labels["z"][idx]], dim=-1),  # [s, z]
+            next_actor_in=th.cat([next_obs, labels["z_next"][idx]], dim=-1),  # [s', z']
+            critic_in=th.cat([obs, self._critic_context(labels, idx, "z")], dim=-1),
+            next_critic_in=th.cat([next_obs, self._critic_context(labels, idx, "z_next")], dim=-1),
+            actions=labels["actions"][idx],
+            rewards=labels["rewards"][idx],
+            not_done=1.0 - labels["terminated"][idx],
+        )
 
-        # Actor: minimise E[alpha * log pi(a|s,z) - min_k Q_k(s,z,a)], a ~ pi; the critics are held fixed.
-        ent_coef = self.log_ent_coef.detach().exp()
-        policy.critic.requires_grad_(False)
-        with self._autocast():  # forward passes only: the networks return float32, the losses are float32
-            pi_actions, pi_log_prob = policy.actor.sample(actor_in)
-            q_pi = critic(th.cat([critic_ctx, pi_actions], dim=-1)).min(dim=0).values
-        policy.critic.requires_grad_(True)
-        actor_loss = (ent_coef * pi_log_prob - q_pi).mean()
-        self.actor_optimizer.zero_grad(set_to_none=True)
-        actor_loss.backward()
-        self.actor_optimizer.step()
-
-        # Automatic entropy coefficient: drive the policy's entropy towards the target -|A|.
-        ent_coef_loss = -(self.log_ent_coef * (pi_log_prob.detach() + self._target_entropy)).mean()
-        self.ent_coef_optimizer.zero_grad(set_to_none=True)
-        ent_coef_loss.backward()
-        self.ent_coef_optimizer.step()
-
-        with th.no_grad(), self._autocast():
-            # Deterministic backup: y = r + gamma (1 - d) min_k Q'_k(s', z', a'), a' ~ pi(.|s', z'), no entropy term.
-            next_actions = policy.actor.sample(next_actor_in)[0]
-            next_q = critic_target(th.cat([next_critic_ctx, next_actions], dim=-1)).min(dim=0).values
-            target_q = rewards + self.gamma * not_done * next_q
-            # Actions for the CQL penalty, each with its log-density for importance weighting:
-            # uniform on [-1, 1]^|A|, and n_act samples of the (updated) policy at s and at s'.
-            act_dim = actions.shape[-1]
-            random_actions = th.rand(n_act, self.batch_size, act_dim, device=self.device) * 2 - 1
-            random_log_density = th.full((n_act, self.batch_size), act_dim * math.log(0.5), device=self.device)
-            current_actions, current_log_prob = policy.actor.sample(actor_in, n_act)
-            next_state_actions, next_state_log_prob = policy.actor.sample(next_actor_in, n_act)
-            sampled = th.cat([random_actions, current_actions, next_state_actions])  # (3n, B, |A|)
-            sampled_log_density = th.cat([random_log_density, current_log_prob, next_state_log_prob])  # (3n, B)
-
-        # One fused pass of both critics over the data action and the 3n sampled actions, all at (s, z).
-        all_actions = th.cat([actions.unsqueeze(0), sampled])  # (1 + 3n, B, |A|)
-        ctx = critic_ctx.unsqueeze(0).expand(all_actions.shape[0], -1, -1)
-        with self._autocast():
-            q_all = critic(th.cat([ctx, all_actions], dim=-1).reshape(-1, critic_ctx.shape[-1] + act_dim))
-        q_all = q_all.view(policy.n_critics, 1 + 3 * n_act, self.batch_size)
-        q_data = q_all[:, 0]  # (n_critics, B)
-        td_loss = (q_data - target_q).square().mean(dim=-1).sum()
-        # CQL(H): T * logsumexp over all 3n sampled actions of (Q - log density) / T, minus Q of the data action.
-        weighted = (q_all[:, 1:] - sampled_log_density) / self.cql_temperature
-        if self.authors_cql_logsumexp:  # the authors' variant: over the 3 kinds only, then the mean over samples
-            soft_max = th.logsumexp(weighted.view(policy.n_critics, 3, n_act, -1), dim=1).mean(dim=1)
-        else:
-            soft_max = th.logsumexp(weighted, dim=1)
-        cql_penalty = (self.cql_temperature * soft_max - q_data).mean(dim=-1)
-        critic_loss = td_loss + self.cql_weight * cql_penalty.sum()
-        self.critic_optimizer.zero_grad(set_to_none=True)
-        critic_loss.backward()
-        self.critic_optimizer.step()
-        polyak_update(policy.critic.parameters(), policy.critic_target.parameters(), self.tau)
-
-        logs = {
-            "actor_loss": actor_loss.detach(),
-            "critic_loss": critic_loss.detach(),
-            "td_loss": td_loss.detach(),
-            "cql_penalty": cql_penalty.detach().mean(),
-            "ent_coef": ent_coef.squeeze(),
-            "ent_coef_loss": ent_coef_loss.detach(),
-            "q_data": q_data.detach().mean(),
-        }
-        return logs
+    def _offline_step(self, labels: dict[str, th.Tensor]) -> dict[str, th.Tensor]:
+        """Stage 2: one gradient step of the offline learner on a batch of labelled transitions."""
+        return self._learner.update(self, self._sample_batch(labels))
 
     # ------------------------------------------------------------------------------------------ prediction
 

@@ -1,0 +1,108 @@
+"""What every offline learner shares: the z-labelled batch it takes, and the SAC actor and entropy steps.
+
+An offline learner trains DORA's actor ``pi(a | s, z)`` and critics ``Q(s, z, a)`` from transitions that the
+frozen encoder has labelled with ``z_t`` and ``z_{t+1}``. Each learner (``cql``, ``edac``, ``combo``) is one
+module whose update reads top to bottom as its paper's; they differ in the critic's loss, and all three keep
+SAC's actor loss and automatic entropy coefficient, which live here once.
+"""
+
+from __future__ import annotations
+
+import abc
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, ClassVar
+
+import torch as th
+
+if TYPE_CHECKING:
+    from sb3_dora.dora.dora import DORA
+
+
+@dataclass
+class Batch:
+    """A batch of ``B`` z-labelled transitions, as every learner's update takes it.
+
+    :param actor_in: ``[s, z_t]`` ``(B, obs + latent)``: the actor's input
+    :param next_actor_in: ``[s', z_{t+1}]``
+    :param critic_in: ``[s, z]`` of the critics (the transition's ``z_t``, or the authors' noisy task mean)
+    :param next_critic_in: ``[s', z']`` of the target critics
+    :param actions: the data's actions, scaled to ``[-1, 1]`` ``(B, |A|)``
+    :param rewards: ``(B,)``
+    :param not_done: ``1 - terminated`` ``(B,)``
+    """
+
+    actor_in: th.Tensor
+    next_actor_in: th.Tensor
+    critic_in: th.Tensor
+    next_critic_in: th.Tensor
+    actions: th.Tensor
+    rewards: th.Tensor
+    not_done: th.Tensor
+
+    def __len__(self) -> int:
+        return self.actions.shape[0]
+
+
+class OfflineLearner(abc.ABC):
+    """The offline RL stage of DORA: one gradient step on a labelled batch.
+
+    A learner holds its own hyperparameters; the networks, optimizers and the shared hyperparameters (``gamma``,
+    ``tau``, the CQL penalty's) are DORA's, passed to :meth:`update` as the model.
+
+    :param kwargs: the learner's hyperparameters (``DORA(learner_kwargs=...)``); unknown ones are refused
+    """
+
+    #: the name ``DORA(learner=...)`` takes
+    name: ClassVar[str]
+
+    def policy_kwargs(self) -> dict[str, Any]:
+        """:return: entries of the policy's keyword arguments the learner needs (EDAC: ``n_critics``)."""
+        return {}
+
+    def init_networks(self, model: DORA) -> None:  # noqa: B027  (optional: most learners keep the defaults)
+        """Initialise the freshly built networks as the learner's reference does (default: as built)."""
+
+    @abc.abstractmethod
+    def update(self, model: DORA, batch: Batch) -> dict[str, th.Tensor]:
+        """One gradient step of every network the learner trains.
+
+        :param model: the DORA model (networks, optimizers, shared hyperparameters)
+        :param batch: the labelled transitions
+        :return: the step's logs (0-d tensors, not read back: see ``DORA._accumulate``)
+        """
+
+
+def actor_and_entropy_step(
+    model: DORA, batch: Batch, critic: Any, max_ent_coef: float | None = None
+) -> dict[str, th.Tensor]:
+    """SAC's actor step, then its automatic entropy coefficient step.
+
+    Actor: minimise ``E[alpha * log pi(a|s,z) - min_k Q_k(s,z,a)]``, ``a ~ pi``, the critics held fixed (their
+    parameters are frozen during the backward pass, so no gradient of theirs is computed). Entropy coefficient:
+    drive the policy's entropy towards the target ``-|A|``.
+
+    :param model: the DORA model
+    :param batch: the labelled transitions
+    :param critic: the critic as the step calls it (compiled or not)
+    :param max_ent_coef: an upper bound of ``alpha`` in the actor loss (OfflineRL-Kit's EDAC: 1.0), or None
+    :return: ``actor_loss``, ``ent_coef``, ``ent_coef_loss``
+    """
+    policy = model.policy
+    ent_coef = model.log_ent_coef.detach().exp()
+    if max_ent_coef is not None:
+        ent_coef = ent_coef.clamp(max=max_ent_coef)
+    policy.critic.requires_grad_(False)
+    with model._autocast():  # forward passes only: the networks return float32, the losses are float32
+        pi_actions, pi_log_prob = policy.actor.sample(batch.actor_in)
+        q_pi = critic(th.cat([batch.critic_in, pi_actions], dim=-1)).min(dim=0).values
+    policy.critic.requires_grad_(True)
+    actor_loss = (ent_coef * pi_log_prob - q_pi).mean()
+    model.actor_optimizer.zero_grad(set_to_none=True)
+    actor_loss.backward()
+    model.actor_optimizer.step()
+
+    ent_coef_loss = -(model.log_ent_coef * (pi_log_prob.detach() + model._target_entropy)).mean()
+    model.ent_coef_optimizer.zero_grad(set_to_none=True)
+    ent_coef_loss.backward()
+    model.ent_coef_optimizer.step()
+    return {"actor_loss": actor_loss.detach(), "ent_coef": ent_coef.squeeze(), "ent_coef_loss": ent_coef_loss.detach()}

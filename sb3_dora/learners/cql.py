@@ -1,0 +1,107 @@
+"""Contextual CQL (SPEC 5), DORA's offline learner: OfflineRL-Kit's CQL(H) on ``[s, z]``, read top to bottom.
+
+Where it differs from OfflineRL-Kit:
+
+- the CQL penalty's logsumexp runs over all ``3 * cql_n_actions`` sampled actions of each state (random, current
+  policy at ``s``, current policy at ``s'``); OfflineRL-Kit's, as the DORA authors ran it, covers 3 values
+  (``DORA(authors_cql_logsumexp=True)`` reproduces it);
+- the twin critics are one fused network (a batched matmul per layer) and the ``cql_n_actions`` policy samples
+  share one actor forward pass per state: the same maths, fewer passes;
+- the critics' parameters are frozen during the actor's backward pass (OfflineRL-Kit computes and discards
+  those gradients).
+
+The hyperparameters are DORA's own arguments (``cql_weight``, ``cql_temperature``, ``cql_n_actions``, ``gamma``,
+``tau``), as before the learners were separate; COMBO's conservative term reuses :func:`cql_penalty`.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING, ClassVar
+
+import torch as th
+from stable_baselines3.common.utils import polyak_update
+
+from sb3_dora.learners.base import Batch, OfflineLearner, actor_and_entropy_step
+
+if TYPE_CHECKING:
+    from sb3_dora.dora.dora import DORA
+
+
+def cql_penalty(
+    model: DORA, q_all: th.Tensor, sampled_log_density: th.Tensor, n_act: int
+) -> tuple[th.Tensor, th.Tensor]:
+    """CQL(H)'s conservative term: ``T * logsumexp_a (Q(s, a) - log density(a)) / T - Q(s, a_data)``.
+
+    :param q_all: ``(n_critics, 1 + 3n, B)``: Q of the data action, then of the ``3n`` sampled actions
+    :param sampled_log_density: ``(3n, B)``: each sampled action's log-density (importance weight)
+    :param n_act: ``n``, actions sampled per kind
+    :return: the penalty per critic ``(n_critics,)`` and Q of the data actions ``(n_critics, B)``
+    """
+    q_data = q_all[:, 0]
+    weighted = (q_all[:, 1:] - sampled_log_density) / model.cql_temperature
+    if model.authors_cql_logsumexp:  # the authors' variant: over the 3 kinds only, then the mean over samples
+        soft_max = th.logsumexp(weighted.view(q_all.shape[0], 3, n_act, -1), dim=1).mean(dim=1)
+    else:
+        soft_max = th.logsumexp(weighted, dim=1)
+    return (model.cql_temperature * soft_max - q_data).mean(dim=-1), q_data
+
+
+def sampled_actions(model: DORA, batch: Batch, n_act: int) -> tuple[th.Tensor, th.Tensor]:
+    """The actions of the CQL penalty, each with its log-density for importance weighting: uniform on
+    ``[-1, 1]^|A|``, and ``n_act`` samples of the (updated) policy at ``s`` and at ``s'``.
+
+    :return: actions ``(3n, B, |A|)`` and log-densities ``(3n, B)`` (no gradient)
+    """
+    policy, n, act_dim = model.policy, len(batch), batch.actions.shape[-1]
+    with th.no_grad(), model._autocast():
+        random_actions = th.rand(n_act, n, act_dim, device=model.device) * 2 - 1
+        random_log_density = th.full((n_act, n), act_dim * math.log(0.5), device=model.device)
+        current_actions, current_log_prob = policy.actor.sample(batch.actor_in, n_act)
+        next_state_actions, next_state_log_prob = policy.actor.sample(batch.next_actor_in, n_act)
+    return (
+        th.cat([random_actions, current_actions, next_state_actions]),
+        th.cat([random_log_density, current_log_prob, next_state_log_prob]),
+    )
+
+
+class CQL(OfflineLearner):
+    """Contextual CQL(H) with SAC's actor and a deterministic backup (no entropy term in the target)."""
+
+    name: ClassVar[str] = "cql"
+
+    def update(self, model: DORA, batch: Batch) -> dict[str, th.Tensor]:
+        policy, n_act = model.policy, model.cql_n_actions
+        critic, critic_target = model._critics()
+        logs = actor_and_entropy_step(model, batch, critic)
+
+        with th.no_grad(), model._autocast():
+            # Deterministic backup: y = r + gamma (1 - d) min_k Q'_k(s', z', a'), a' ~ pi(.|s', z'), no entropy term.
+            next_actions = policy.actor.sample(batch.next_actor_in)[0]
+            next_q = critic_target(th.cat([batch.next_critic_in, next_actions], dim=-1)).min(dim=0).values
+            target_q = batch.rewards + model.gamma * batch.not_done * next_q
+        sampled, sampled_log_density = sampled_actions(model, batch, n_act)
+
+        # One fused pass of both critics over the data action and the 3n sampled actions, all at (s, z).
+        all_actions = th.cat([batch.actions.unsqueeze(0), sampled])  # (1 + 3n, B, |A|)
+        ctx = batch.critic_in.unsqueeze(0).expand(all_actions.shape[0], -1, -1)
+        with model._autocast():
+            q_all = critic(th.cat([ctx, all_actions], dim=-1).reshape(-1, ctx.shape[-1] + all_actions.shape[-1]))
+        q_all = q_all.view(policy.n_critics, 1 + 3 * n_act, len(batch))
+        penalty, q_data = cql_penalty(model, q_all, sampled_log_density, n_act)
+        td_loss = (q_data - target_q).square().mean(dim=-1).sum()
+        critic_loss = td_loss + model.cql_weight * penalty.sum()
+        model.critic_optimizer.zero_grad(set_to_none=True)
+        critic_loss.backward()
+        model.critic_optimizer.step()
+        polyak_update(policy.critic.parameters(), policy.critic_target.parameters(), model.tau)
+
+        return {
+            "actor_loss": logs["actor_loss"],
+            "critic_loss": critic_loss.detach(),
+            "td_loss": td_loss.detach(),
+            "cql_penalty": penalty.detach().mean(),
+            "ent_coef": logs["ent_coef"],
+            "ent_coef_loss": logs["ent_coef_loss"],
+            "q_data": q_data.detach().mean(),
+        }
