@@ -102,6 +102,28 @@ def method_encoder_rates(data: MultiTaskDataset, device: th.device, seconds: flo
         print(f"{name:<14} {model.latent_dim:>10} {encoder_rate:>13.0f}")
 
 
+def learner_rates(data: MultiTaskDataset, device: th.device, seconds: float, sync, precisions: list[str]) -> None:
+    """Print the offline step's updates per second of every learner at the paper's sizes."""
+    from sb3_dora.learners import LEARNERS
+
+    print(f"\n{'learner':<8} {'precision':<9} {'critics':>7} {'upd/s':>7}")
+    for name in LEARNERS:
+        for precision in precisions:
+            model = DORA(
+                dataset=data,
+                encoder_steps=0,
+                device=device,
+                seed=0,
+                precision=precision,
+                learner=name,
+                **PRESETS["paper"],
+            )
+            model.train_encoder(0)
+            labels = model._label_transitions()
+            updates = rate(lambda model=model, labels=labels: model._offline_step(labels), seconds, sync)
+            print(f"{name:<8} {precision:<9} {model.policy.n_critics:>7} {updates:>7.1f}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--device", default="cpu")
@@ -164,6 +186,7 @@ def main() -> None:
                     f"{cql_rate:>10.1f} {flops / 1e9:>14.3f} {achieved:>12.1f} {achieved / peaks[precision]:>8.0%} "
                     f"{warm_up if compiled else float('nan'):>9.1f}"
                 )
+    learner_rates(data, device, args.seconds, sync, precisions)
     method_encoder_rates(data, device, args.seconds, sync)
 
 

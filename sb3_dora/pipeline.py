@@ -126,13 +126,16 @@ def resolve_methods(
 
 
 def method_settings(settings: dict[str, Any], method: str) -> dict[str, Any]:
-    """DORA's constructor arguments of one method of a run: the run's ``dora`` with the method's entries.
+    """DORA's constructor arguments of one method of a run: the run's ``dora`` with the method's entries, and
+    the method's ``per_env`` entries for the run's env (EDAC's ensemble size differs between families).
 
     :raises ValueError: if the run has no such method
     """
     if method not in settings["methods"]:
         raise ValueError(f"The run has no method {method!r}; its methods are {', '.join(settings['methods'])}.")
-    return merge(settings["dora"], settings["methods"][method])
+    entries = dict(settings["methods"][method])
+    per_env = entries.pop("per_env", None) or {}
+    return merge(merge(settings["dora"], entries), per_env.get(settings["env_id"]) or {})
 
 
 def resolve_settings(

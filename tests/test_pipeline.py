@@ -211,3 +211,11 @@ def test_a_missing_optional_package_is_named_before_any_work(
         pipeline.check_report_requirements(
             pipeline.resolve_settings(None, "tiny", config=tiny_config, methods=["focal"])
         )
+
+
+def test_a_methods_per_env_entries_apply_to_that_env_only() -> None:
+    for env_id, n_critics in (("DoraHopperGravity-v0", 50), ("DoraCheetahGravity-v0", 10)):
+        settings = pipeline.resolve_settings(env_id, "quickstart", methods=["dora-edac"])
+        kwargs = pipeline.method_settings(settings, "dora-edac")
+        assert kwargs["learner"] == "edac" and kwargs["learner_kwargs"] == {"n_critics": n_critics, "eta": 1.0}
+        assert "per_env" not in kwargs and kwargs["batch_size"] == 128  # the preset's entries stay

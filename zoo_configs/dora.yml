@@ -58,7 +58,8 @@ DoraPendulumGravity-v0:
 
 # The method registry of `sb3-dora run --methods ...` (rl-zoo ignores this key: it is not an env id). Each method
 # is DORA's two-stage training with these entries replacing the env's settings above (policy_kwargs merged key
-# by key); every method shares the contextual CQL stage and the evaluation, as the paper's baselines do. The
+# by key; `per_env: {ENV_ID: {...}}` replaces some for one env only); the encoder baselines share the contextual
+# CQL stage and the evaluation, as the paper's baselines do; dora-edac changes the learner instead. The
 # encoders' own constants are their constructors' defaults (the reference code's): see sb3_dora/encoders/.
 methods:
   dora: {}
@@ -91,6 +92,18 @@ methods:
     observe_task: true
     policy_kwargs:
       context_encoder_class: NoContextEncoder
+  # DORA's encoder with EDAC instead of CQL (paper Table 7), OfflineRL-Kit's EDAC defaults: N = 10 critics for
+  # HalfCheetah and Walker2d, 50 for Hopper (per_env: entries for one env id only); eta = 1. The reference has
+  # no InvertedDoublePendulum setting: Pendulum-gravity keeps N = 10.
+  dora-edac:
+    learner: edac
+    learner_kwargs:
+      n_critics: 10
+      eta: 1.0
+    per_env:
+      DoraHopperGravity-v0:
+        learner_kwargs:
+          n_critics: 50
 
 # Named presets of `sb3-dora run` (and of `python -m sb3_dora.zoo --preset NAME`): each replaces entries of the
 # env's settings above. rl-zoo ignores this key (it is not an env id).

@@ -322,7 +322,7 @@ class DORA(BaseAlgorithm):
         optimizers = ["actor_optimizer", "critic_optimizer", "ent_coef_optimizer"]
         if self.encoder_optimizer is not None:
             optimizers.insert(0, "encoder_optimizer")
-        return ["policy", *optimizers], ["log_ent_coef"]
+        return ["policy", *self._learner.saved_modules(), *optimizers], ["log_ent_coef"]
 
     def _init_callback(self, callback: MaybeCallback, progress_bar: bool = False) -> BaseCallback:
         if isinstance(callback, list):
@@ -405,6 +405,8 @@ class DORA(BaseAlgorithm):
                     checkpointer.write()  # the encoder stage's result, kept on its own
             if self._labels is None:
                 self._labels = self._label_transitions()
+            if self._learner.setup(self, self._labels) and checkpointer is not None:
+                checkpointer.write()  # e.g. COMBO's trained dynamics: never trained twice
             while self.num_timesteps < total_timesteps:
                 logs = self._offline_step(self._labels)
                 self.num_timesteps += 1
@@ -649,9 +651,10 @@ class DORA(BaseAlgorithm):
         mean = labels["task_mean_z"][labels["task_ids"][idx]]
         return mean + self.critic_task_mean_noise * th.randn_like(mean)
 
-    def _sample_batch(self, labels: dict[str, th.Tensor]) -> Batch:
-        """``batch_size`` labelled transitions drawn uniformly from all tasks' data."""
-        idx = th.as_tensor(self._rng.integers(len(self.dataset), size=self.batch_size), device=self.device)
+    def _sample_batch(self, labels: dict[str, th.Tensor], n: int | None = None) -> Batch:
+        """``n`` (default ``batch_size``) labelled transitions drawn uniformly from all tasks' data."""
+        size = self.batch_size if n is None else n
+        idx = th.as_tensor(self._rng.integers(len(self.dataset), size=size), device=self.device)
         obs, next_obs = labels["observations"][idx], labels["next_observations"][idx]
         return Batch(
             actor_in=th.cat([obs, labels["z"][idx]], dim=-1),  # [s, z]

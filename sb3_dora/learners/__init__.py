@@ -1,6 +1,8 @@
 """DORA's offline learners: the RL stage on z-labelled transitions (``DORA(learner=..., learner_kwargs=...)``).
 
-- ``cql``: contextual CQL(H), the paper's learner (:mod:`sb3_dora.learners.cql`).
+- ``cql``: contextual CQL(H), the paper's learner (:mod:`sb3_dora.learners.cql`);
+- ``edac``: SAC-N with the ensemble-gradient diversity penalty (:mod:`sb3_dora.learners.edac`);
+- ``combo``: CQL on real and z-conditioned model rollouts (:mod:`sb3_dora.learners.combo`).
 """
 
 from __future__ import annotations
@@ -9,10 +11,12 @@ import inspect
 from typing import Any
 
 from sb3_dora.learners.base import Batch, OfflineLearner, actor_and_entropy_step
+from sb3_dora.learners.combo import COMBO
 from sb3_dora.learners.cql import CQL
+from sb3_dora.learners.edac import EDAC
 
 #: learner name -> class
-LEARNERS: dict[str, type[OfflineLearner]] = {CQL.name: CQL}
+LEARNERS: dict[str, type[OfflineLearner]] = {CQL.name: CQL, EDAC.name: EDAC, COMBO.name: COMBO}
 
 
 def make_learner(name: str, kwargs: dict[str, Any] | None = None) -> OfflineLearner:
@@ -32,4 +36,4 @@ def make_learner(name: str, kwargs: dict[str, Any] | None = None) -> OfflineLear
     return cls(**kwargs)
 
 
-__all__ = ["CQL", "LEARNERS", "Batch", "OfflineLearner", "actor_and_entropy_step", "make_learner"]
+__all__ = ["COMBO", "CQL", "EDAC", "LEARNERS", "Batch", "OfflineLearner", "actor_and_entropy_step", "make_learner"]

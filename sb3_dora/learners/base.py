@@ -42,6 +42,13 @@ class Batch:
     def __len__(self) -> int:
         return self.actions.shape[0]
 
+    @staticmethod
+    def concat(first: Batch, second: Batch) -> Batch:
+        """:return: the transitions of both batches, ``first``'s first."""
+        return Batch(
+            **{name: th.cat([getattr(first, name), getattr(second, name)]) for name in Batch.__dataclass_fields__}
+        )
+
 
 class OfflineLearner(abc.ABC):
     """The offline RL stage of DORA: one gradient step on a labelled batch.
@@ -60,7 +67,21 @@ class OfflineLearner(abc.ABC):
         return {}
 
     def init_networks(self, model: DORA) -> None:  # noqa: B027  (optional: most learners keep the defaults)
-        """Initialise the freshly built networks as the learner's reference does (default: as built)."""
+        """Initialise the freshly built networks as the learner's reference does, and build the learner's own
+        modules as attributes of the model (default: nothing). A loaded model's saved weights then replace them."""
+
+    def saved_modules(self) -> list[str]:
+        """:return: attributes of the model that :meth:`init_networks` built and a save must carry (COMBO's
+        ``dynamics``)."""
+        return []
+
+    def setup(self, model: DORA, labels: dict[str, th.Tensor]) -> bool:
+        """Prepare the offline stage once the data are labelled, before its first step (COMBO trains its
+        dynamics model here, once per model).
+
+        :return: whether it did work worth a checkpoint
+        """
+        return False
 
     @abc.abstractmethod
     def update(self, model: DORA, batch: Batch) -> dict[str, th.Tensor]:

@@ -28,10 +28,24 @@ if TYPE_CHECKING:
     from sb3_dora.dora.dora import DORA
 
 
+def soft_maximum(model: DORA, q_sampled: th.Tensor, sampled_log_density: th.Tensor, n_act: int) -> th.Tensor:
+    """CQL(H)'s soft maximum of Q over the sampled actions: ``T * logsumexp_a (Q(s, a) - log density(a)) / T``.
+
+    :param q_sampled: ``(n_critics, 3n, B)``: Q of the ``3n`` sampled actions (random, pi(s), pi(s'))
+    :param sampled_log_density: ``(3n, B)``: each sampled action's log-density (importance weight)
+    :param n_act: ``n``, actions sampled per kind
+    :return: ``(n_critics, B)``
+    """
+    weighted = (q_sampled - sampled_log_density) / model.cql_temperature
+    if model.authors_cql_logsumexp:  # the authors' variant: over the 3 kinds only, then the mean over samples
+        return model.cql_temperature * th.logsumexp(weighted.view(q_sampled.shape[0], 3, n_act, -1), dim=1).mean(dim=1)
+    return model.cql_temperature * th.logsumexp(weighted, dim=1)
+
+
 def cql_penalty(
     model: DORA, q_all: th.Tensor, sampled_log_density: th.Tensor, n_act: int
 ) -> tuple[th.Tensor, th.Tensor]:
-    """CQL(H)'s conservative term: ``T * logsumexp_a (Q(s, a) - log density(a)) / T - Q(s, a_data)``.
+    """CQL(H)'s conservative term: the soft maximum of Q at each state minus Q of its data action.
 
     :param q_all: ``(n_critics, 1 + 3n, B)``: Q of the data action, then of the ``3n`` sampled actions
     :param sampled_log_density: ``(3n, B)``: each sampled action's log-density (importance weight)
@@ -39,12 +53,7 @@ def cql_penalty(
     :return: the penalty per critic ``(n_critics,)`` and Q of the data actions ``(n_critics, B)``
     """
     q_data = q_all[:, 0]
-    weighted = (q_all[:, 1:] - sampled_log_density) / model.cql_temperature
-    if model.authors_cql_logsumexp:  # the authors' variant: over the 3 kinds only, then the mean over samples
-        soft_max = th.logsumexp(weighted.view(q_all.shape[0], 3, n_act, -1), dim=1).mean(dim=1)
-    else:
-        soft_max = th.logsumexp(weighted, dim=1)
-    return (model.cql_temperature * soft_max - q_data).mean(dim=-1), q_data
+    return (soft_maximum(model, q_all[:, 1:], sampled_log_density, n_act) - q_data).mean(dim=-1), q_data
 
 
 def sampled_actions(model: DORA, batch: Batch, n_act: int) -> tuple[th.Tensor, th.Tensor]:

@@ -1,0 +1,222 @@
+"""COMBO (Yu et al., 2021) as DORA's offline learner (paper Table 7's "DORA(COMBO)"): CQL on batches of real and
+model-generated transitions, with OfflineRL-Kit's defaults (``offlinerlkit/policy/model_based/combo.py``,
+``run_example/run_combo.py``), read top to bottom in :meth:`COMBO.update`.
+
+- A z-conditioned dynamics ensemble (:class:`~sb3_dora.learners.dynamics.GaussianEnsemble`, 7 members, 5 elites)
+  is trained once per model at the start of the offline stage, on every labelled transition ``(s, z, a) ->
+  (s' - s, r)``, and saved with the model (a resumed training does not retrain it).
+- Every ``rollout_freq`` steps, ``rollout_length``-step rollouts of the current policy start from
+  ``rollout_batch_size`` real states, each holding its start transition's ``z`` (the task does not change within
+  a few steps, and a new ``z`` would need an imagined window), ended by the family's termination function
+  (:mod:`sb3_dora.learners.termination`); the model buffer keeps the last ``model_retain_epochs`` rollouts.
+- Each step's batch is ``real_ratio`` real transitions and the rest from the model buffer. The critics'
+  loss: the Bellman error on the mixed batch (deterministic backup, as the CQL learner) plus ``cql_weight`` times
+  the CQL(H) soft maximum over sampled actions at the mixed batch's states ("rho_s = mix") minus the mean Q of
+  the real transitions. The actor is SAC's on the mixed batch.
+
+Where it differs from the reference: the dynamics take ``z`` (above); the soft maximum covers all
+``3 * cql_n_actions`` sampled actions (the reference's, as the CQL learner's, covers 3 values:
+``DORA(authors_cql_logsumexp=True)``); the model buffer is not part of a checkpoint (hundreds of MB at the
+reference's sizes): a resumed training refills it with a rollout at its first step, so COMBO's resume is exact
+up to those rollouts, not bit for bit.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import TYPE_CHECKING, ClassVar
+
+import torch as th
+from stable_baselines3.common.utils import polyak_update
+
+from sb3_dora.learners.base import Batch, OfflineLearner, actor_and_entropy_step
+from sb3_dora.learners.cql import sampled_actions, soft_maximum
+from sb3_dora.learners.dynamics import GaussianEnsemble
+from sb3_dora.learners.termination import termination_fn
+
+if TYPE_CHECKING:
+    from sb3_dora.dora.dora import DORA
+
+
+class COMBO(OfflineLearner):
+    """CQL on real and z-conditioned model rollouts.
+
+    :param real_ratio: share of real transitions in each batch (reference: 0.5)
+    :param rollout_freq: gradient steps between two rounds of rollouts (1000)
+    :param rollout_batch_size: real start states per round (50,000)
+    :param rollout_length: steps per rollout (5; the reference uses 1 for Walker2d)
+    :param model_retain_epochs: rounds of rollouts the model buffer keeps (5)
+    :param n_members: dynamics ensemble members (7)
+    :param n_elites: members sampled from (5)
+    :param dynamics_hidden: hidden layer sizes of each member (4 x 200)
+    :param dynamics_lr: Adam learning rate of the dynamics (1e-3)
+    :param dynamics_batch_size: transitions per dynamics step (256)
+    :param dynamics_max_epochs: an upper bound of the dynamics' epochs (None: until early stopping, as the
+        reference)
+    """
+
+    name: ClassVar[str] = "combo"
+
+    def __init__(
+        self,
+        real_ratio: float = 0.5,
+        rollout_freq: int = 1000,
+        rollout_batch_size: int = 50_000,
+        rollout_length: int = 5,
+        model_retain_epochs: int = 5,
+        n_members: int = 7,
+        n_elites: int = 5,
+        dynamics_hidden: Sequence[int] = (200, 200, 200, 200),
+        dynamics_lr: float = 1e-3,
+        dynamics_batch_size: int = 256,
+        dynamics_max_epochs: int | None = None,
+    ) -> None:
+        if not 0.0 < real_ratio <= 1.0:
+            raise ValueError(f"real_ratio must be in (0, 1], got {real_ratio}.")
+        for name, value in (("rollout_freq", rollout_freq), ("rollout_batch_size", rollout_batch_size)):
+            if int(value) < 1:
+                raise ValueError(f"{name} must be at least 1, got {value}.")
+        self.real_ratio = float(real_ratio)
+        self.rollout_freq = int(rollout_freq)
+        self.rollout_batch_size = int(rollout_batch_size)
+        self.rollout_length = int(rollout_length)
+        self.model_retain_epochs = int(model_retain_epochs)
+        self.n_members, self.n_elites = int(n_members), int(n_elites)
+        self.dynamics_hidden = [int(h) for h in dynamics_hidden]
+        self.dynamics_lr = float(dynamics_lr)
+        self.dynamics_batch_size = int(dynamics_batch_size)
+        self.dynamics_max_epochs = dynamics_max_epochs
+        self._buffer: dict[str, th.Tensor] | None = None
+        self._buffer_size = self._buffer_next = 0
+
+    # ----------------------------------------------------------------------------------------- dynamics
+
+    def saved_modules(self) -> list[str]:
+        return ["dynamics"]
+
+    def init_networks(self, model: DORA) -> None:
+        obs_dim, act_dim = model.policy.obs_dim, model.policy.act_dim
+        model.dynamics = GaussianEnsemble(
+            obs_dim + model.latent_dim + act_dim, obs_dim + 1, self.n_members, self.n_elites, self.dynamics_hidden
+        ).to(model.device)
+
+    def setup(self, model: DORA, labels: dict[str, th.Tensor]) -> bool:
+        dynamics: GaussianEnsemble = model.dynamics
+        self._termination = termination_fn(model.dataset.env_id)
+        if bool(dynamics.trained):
+            return False
+        obs = labels["observations"].float()
+        inputs = th.cat([obs, labels["z"], labels["actions"]], dim=-1)
+        targets = th.cat([labels["next_observations"].float() - obs, labels["rewards"].float()[:, None]], dim=-1)
+        result = dynamics.fit(
+            inputs,
+            targets,
+            model._rng,
+            batch_size=self.dynamics_batch_size,
+            lr=self.dynamics_lr,
+            max_epochs=self.dynamics_max_epochs,
+        )
+        model.logger.record("dynamics/epochs", result["epochs"])
+        model.logger.record("dynamics/holdout_mse", result["holdout_mse"])
+        return True
+
+    # ----------------------------------------------------------------------------------------- rollouts
+
+    def _add(self, rows: dict[str, th.Tensor]) -> None:
+        """Append transitions to the model buffer, the oldest overwritten once it is full."""
+        n = len(rows["actions"])
+        capacity = self.rollout_batch_size * self.rollout_length * self.model_retain_epochs
+        if self._buffer is None:
+            self._buffer = {
+                k: th.empty((capacity, *v.shape[1:]), dtype=v.dtype, device=v.device) for k, v in rows.items()
+            }
+        positions = (self._buffer_next + th.arange(n, device=rows["actions"].device)) % capacity
+        for key, value in rows.items():
+            self._buffer[key][positions] = value
+        self._buffer_next = (self._buffer_next + n) % capacity
+        self._buffer_size = min(self._buffer_size + n, capacity)
+
+    @th.no_grad()
+    def rollout(self, model: DORA, labels: dict[str, th.Tensor]) -> int:
+        """One round of model rollouts of the current policy from real states, z held at the start's.
+
+        :return: the transitions added
+        """
+        idx = th.as_tensor(model._rng.integers(len(model.dataset), size=self.rollout_batch_size), device=model.device)
+        obs, z = labels["observations"][idx].float(), labels["z"][idx]
+        critic_z = model._critic_context(labels, idx, "z")
+        added = 0
+        for _ in range(self.rollout_length):
+            actions = model.policy.actor.sample(th.cat([obs, z], dim=-1))[0]
+            delta = model.dynamics.sample(th.cat([obs, z, actions], dim=-1))
+            next_obs, rewards = obs + delta[:, :-1], delta[:, -1]
+            terminated = self._termination(next_obs)
+            rows = dict(observations=obs, z=z, critic_z=critic_z, actions=actions, rewards=rewards)
+            self._add({**rows, "next_observations": next_obs, "terminated": terminated.float()})
+            added += len(actions)
+            alive = ~terminated
+            if not bool(alive.any()):
+                break
+            obs, z, critic_z = next_obs[alive], z[alive], critic_z[alive]
+        return added
+
+    def _model_batch(self, model: DORA, n: int) -> Batch:
+        idx = th.as_tensor(model._rng.integers(self._buffer_size, size=n), device=model.device)
+        rows = {key: value[idx] for key, value in self._buffer.items()}
+        return Batch(
+            actor_in=th.cat([rows["observations"], rows["z"]], dim=-1),
+            next_actor_in=th.cat([rows["next_observations"], rows["z"]], dim=-1),
+            critic_in=th.cat([rows["observations"], rows["critic_z"]], dim=-1),
+            next_critic_in=th.cat([rows["next_observations"], rows["critic_z"]], dim=-1),
+            actions=rows["actions"],
+            rewards=rows["rewards"],
+            not_done=1.0 - rows["terminated"],
+        )
+
+    # ------------------------------------------------------------------------------------------- update
+
+    def update(self, model: DORA, batch: Batch) -> dict[str, th.Tensor]:
+        """One COMBO step: ``batch`` holds real transitions, of which ``real_ratio * batch_size`` are kept and
+        the rest of the batch comes from the model buffer."""
+        policy, n_act = model.policy, model.cql_n_actions
+        critic, critic_target = model._critics()
+        if self._buffer is None or model.num_timesteps % self.rollout_freq == 0:
+            self.rollout(model, model._labels)
+        n_real = max(1, round(self.real_ratio * len(batch)))
+        real = Batch(**{name: getattr(batch, name)[:n_real] for name in Batch.__dataclass_fields__})
+        mixed = Batch.concat(real, self._model_batch(model, len(batch) - n_real)) if n_real < len(batch) else real
+        logs = actor_and_entropy_step(model, mixed, critic)
+
+        with th.no_grad(), model._autocast():
+            # Deterministic backup on the mixed batch: y = r + gamma (1 - d) min_k Q'_k(s', z', a'), a' ~ pi.
+            next_actions = policy.actor.sample(mixed.next_actor_in)[0]
+            next_q = critic_target(th.cat([mixed.next_critic_in, next_actions], dim=-1)).min(dim=0).values
+            target_q = mixed.rewards + model.gamma * mixed.not_done * next_q
+        sampled, sampled_log_density = sampled_actions(model, mixed, n_act)
+
+        all_actions = th.cat([mixed.actions.unsqueeze(0), sampled])  # (1 + 3n, B, |A|)
+        ctx = mixed.critic_in.unsqueeze(0).expand(all_actions.shape[0], -1, -1)
+        with model._autocast():
+            q_all = critic(th.cat([ctx, all_actions], dim=-1).reshape(-1, ctx.shape[-1] + all_actions.shape[-1]))
+        q_all = q_all.view(policy.n_critics, 1 + 3 * n_act, len(mixed))
+        q_data = q_all[:, 0]
+        td_loss = (q_data - target_q).square().mean(dim=-1).sum()
+        # Conservative term: soft maximum at the mixed states, minus Q of the real transitions only.
+        soft_max = soft_maximum(model, q_all[:, 1:], sampled_log_density, n_act)
+        penalty = soft_max.mean(dim=-1) - q_data[:, :n_real].mean(dim=-1)
+        critic_loss = td_loss + model.cql_weight * penalty.sum()
+        model.critic_optimizer.zero_grad(set_to_none=True)
+        critic_loss.backward()
+        model.critic_optimizer.step()
+        polyak_update(policy.critic.parameters(), policy.critic_target.parameters(), model.tau)
+
+        return {
+            "actor_loss": logs["actor_loss"],
+            "critic_loss": critic_loss.detach(),
+            "td_loss": td_loss.detach(),
+            "cql_penalty": penalty.detach().mean(),
+            "ent_coef": logs["ent_coef"],
+            "ent_coef_loss": logs["ent_coef_loss"],
+            "q_data": q_data.detach().mean(),
+            "model_reward": mixed.rewards[n_real:].mean() if n_real < len(mixed) else mixed.rewards.new_zeros(()),
+        }

@@ -1,0 +1,120 @@
+"""The offline learners: their losses by hand on tiny inputs, and each one training, saving and loading."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch as th
+from conftest import TINY_DORA
+
+from sb3_dora import DORA
+from sb3_dora.dora.policies import EnsembleCritic
+from sb3_dora.learners import make_learner
+from sb3_dora.learners.cql import cql_penalty
+from sb3_dora.learners.edac import diversity_penalty
+
+# ------------------------------------------------------------------------------------------------ by hand
+
+
+def test_edac_diversity_penalty_of_a_linear_ensemble() -> None:
+    # Q_k(s, a) = 5 s + w_k . a + b_k: the action-gradients are w_1 = (1, 0), w_2 = (0, 1), w_3 = (2, 2), whose
+    # unit vectors have the cosines 0 (1, 2), 1/sqrt2 (1, 3) and 1/sqrt2 (2, 3). The sum over i != j counts each
+    # pair twice: 2 * sqrt2 for every transition; over N - 1 = 2 critics: sqrt2.
+    critic = EnsembleCritic(in_dim=3, net_arch=[], n_critics=3)
+    layer = critic.net[-1]
+    with th.no_grad():
+        layer.weight.copy_(th.tensor([[[5.0], [1.0], [0.0]], [[5.0], [0.0], [1.0]], [[5.0], [2.0], [2.0]]]))
+        layer.bias.copy_(th.tensor([0.0, 1.0, 2.0]).view(3, 1, 1))
+    states = th.tensor([[1.0], [-2.0]])
+    actions = th.tensor([[0.5, -1.0], [0.0, 0.0]])
+    penalty, q = diversity_penalty(critic.net, states, actions)
+    assert float(penalty.detach()) == pytest.approx(math.sqrt(2), rel=1e-6)
+    # Q of the same pass: 5 + 0.5 + 0 = 5.5, 5 - 1 + 1 = 5, 5 + 1 - 2 + 2 = 6; and -10, -9, -8 for s = -2, a = 0.
+    assert q.detach().tolist() == [[5.5, -10.0], [5.0, -9.0], [6.0, -8.0]]
+    # Differentiable: the penalty's gradient moves the critics' action weights, not their state weight.
+    penalty.backward()
+    assert layer.weight.grad[:, 1:].abs().sum() > 0 and float(layer.weight.grad[:, 0].abs().sum()) == 0.0
+
+
+def test_edac_identical_critics_have_the_largest_penalty() -> None:
+    # N identical gradients: every cosine is 1, N (N - 1) pairs over N - 1 = N.
+    critic = EnsembleCritic(in_dim=3, net_arch=[], n_critics=4)
+    with th.no_grad():
+        critic.net[-1].weight.copy_(th.tensor([[0.3], [1.0], [-2.0]]).expand(4, 3, 1))
+    penalty, _ = diversity_penalty(critic.net, th.zeros(5, 1), th.rand(5, 2))
+    assert float(penalty.detach()) == pytest.approx(4.0, rel=1e-6)
+
+
+class _Model:
+    """What :func:`cql_penalty` reads of DORA."""
+
+    def __init__(self, temperature: float = 1.0, authors: bool = False) -> None:
+        self.cql_temperature = temperature
+        self.authors_cql_logsumexp = authors
+
+
+def test_cql_penalty_by_hand() -> None:
+    # One critic, one state, one action per kind (random, pi(s), pi(s')), Q(s, a_data) = 1.
+    # (Q - log density): 2 - log 0.5, 0 + 1, 1 - 0, so logsumexp = log(2 e^2 + e + e) and the penalty is that - 1.
+    q_all = th.tensor([[[1.0], [2.0], [0.0], [1.0]]])  # (critics, 1 + 3n, B)
+    log_density = th.tensor([[math.log(0.5)], [-1.0], [0.0]])
+    penalty, q_data = cql_penalty(_Model(), q_all, log_density, n_act=1)
+    assert float(penalty[0]) == pytest.approx(math.log(2 * math.e**2 + 2 * math.e) - 1, rel=1e-6)
+    assert q_data.tolist() == [[1.0]]
+    # Temperature T: T * logsumexp(x / T) - Q_data, x as above.
+    penalty, _ = cql_penalty(_Model(temperature=2.0), q_all, log_density, n_act=1)
+    expected = 2 * math.log(math.exp((2 - math.log(0.5)) / 2) + 2 * math.exp(0.5)) - 1
+    assert float(penalty[0]) == pytest.approx(expected, rel=1e-6)
+
+
+def test_cql_penalty_over_all_actions_and_the_authors_variant() -> None:
+    # n = 2 per kind, log densities 0: random (0, 1), pi(s) (1, 0), pi(s') (0, 0), Q(s, a_data) = 0.
+    q_all = th.tensor([[0.0, 0.0, 1.0, 1.0, 0.0, 0.0, 0.0]]).unsqueeze(-1)
+    zeros = th.zeros(6, 1)
+    ours, _ = cql_penalty(_Model(), q_all, zeros, n_act=2)
+    assert float(ours[0]) == pytest.approx(math.log(4 + 2 * math.e), rel=1e-6)  # over all 6 actions
+    # The authors': over the 3 kinds for each sample index (log(1 + e + 1) for both), then the mean.
+    authors, _ = cql_penalty(_Model(authors=True), q_all, zeros, n_act=2)
+    assert float(authors[0]) == pytest.approx(math.log(2 + math.e), rel=1e-6)
+
+
+# ---------------------------------------------------------------------------------------- training, errors
+
+
+def test_edac_trains_saves_and_loads(random_collected: Path, tmp_path: Path) -> None:
+    kwargs = {**TINY_DORA, "encoder_steps": 20}
+    model = DORA(dataset=random_collected, learner="edac", learner_kwargs=dict(n_critics=5, eta=1.0), **kwargs)
+    critic_layers = [m for m in model.policy.critic.net if hasattr(m, "weight")]
+    assert model.policy.n_critics == 5 and critic_layers[0].weight.shape[0] == 5
+    assert bool((critic_layers[0].bias == 0.1).all()) and float(critic_layers[-1].weight.abs().max()) <= 3e-3
+    logs = []
+    model._accumulate = lambda step_logs: logs.append(step_logs)  # the steps' own logs, before any sum
+    model.learn(10)
+    logs = logs[20:]  # after the encoder's 20 steps
+    assert len(logs) == 10 and all(math.isfinite(float(v)) for step in logs for v in step.values())
+    assert {"diversity_penalty", "td_loss", "critic_loss", "actor_loss"} <= set(logs[0])
+    assert all(float(step["ent_coef"]) <= 1.0 for step in logs)
+    model.save(tmp_path / "edac.zip")
+    loaded = DORA.load(tmp_path / "edac.zip")
+    assert loaded.learner == "edac" and loaded.learner_kwargs == {"n_critics": 5, "eta": 1.0}
+    assert loaded.policy.n_critics == 5
+    obs = np.zeros((1, *model.observation_space.shape), dtype=np.float32)
+    assert np.array_equal(model.predict(obs)[0], loaded.predict(obs)[0])
+    state, loaded_state = model.policy.state_dict(), loaded.policy.state_dict()
+    assert all(th.equal(state[k], loaded_state[k]) for k in state)
+
+
+def test_bad_learners_and_their_kwargs_are_named(random_collected: Path) -> None:
+    with pytest.raises(ValueError, match=r"Unknown learner 'iql': use one of cql, edac"):
+        DORA(dataset=random_collected, learner="iql")
+    with pytest.raises(ValueError, match=r"unknown learner_kwargs \['etta'\]: it takes n_critics, eta"):
+        DORA(dataset=random_collected, learner="edac", learner_kwargs={"etta": 1})
+    with pytest.raises(ValueError, match=r"'cql' got unknown learner_kwargs \['eta'\].*DORA's own cql_\* arguments"):
+        make_learner("cql", {"eta": 1.0})
+    with pytest.raises(ValueError, match="at least 2 critics"):
+        make_learner("edac", {"n_critics": 1})
+    with pytest.raises(ValueError, match=r"policy_kwargs n_critics=2 contradicts learner 'edac'"):
+        DORA(dataset=random_collected, learner="edac", policy_kwargs=dict(n_critics=2))
