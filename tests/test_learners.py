@@ -14,6 +14,7 @@ from sb3_dora import DORA
 from sb3_dora.dora.policies import EnsembleCritic
 from sb3_dora.learners import make_learner
 from sb3_dora.learners.cql import cql_penalty
+from sb3_dora.learners.dynamics import GaussianEnsemble
 from sb3_dora.learners.edac import diversity_penalty
 
 # ------------------------------------------------------------------------------------------------ by hand
@@ -89,7 +90,7 @@ def test_edac_trains_saves_and_loads(random_collected: Path, tmp_path: Path) -> 
     model = DORA(dataset=random_collected, learner="edac", learner_kwargs=dict(n_critics=5, eta=1.0), **kwargs)
     critic_layers = [m for m in model.policy.critic.net if hasattr(m, "weight")]
     assert model.policy.n_critics == 5 and critic_layers[0].weight.shape[0] == 5
-    assert bool((critic_layers[0].bias == 0.1).all()) and float(critic_layers[-1].weight.abs().max()) <= 3e-3
+    assert bool((critic_layers[0].bias == 0.1).all()) and float(critic_layers[-1].weight.detach().abs().max()) <= 3e-3
     logs = []
     model._accumulate = lambda step_logs: logs.append(step_logs)  # the steps' own logs, before any sum
     model.learn(10)
@@ -118,3 +119,83 @@ def test_bad_learners_and_their_kwargs_are_named(random_collected: Path) -> None
         make_learner("edac", {"n_critics": 1})
     with pytest.raises(ValueError, match=r"policy_kwargs n_critics=2 contradicts learner 'edac'"):
         DORA(dataset=random_collected, learner="edac", policy_kwargs=dict(n_critics=2))
+
+
+# -------------------------------------------------------------------------------------------------- COMBO
+
+
+def test_the_dynamics_ensemble_fits_a_linear_system() -> None:
+    # Delta s = A s + B a, r = c . s, no noise: the elites' mean prediction must be close to the truth.
+    gen = np.random.default_rng(0)
+    s, a = gen.normal(size=(3000, 3)), gen.uniform(-1, 1, size=(3000, 2))
+    A, B, c = gen.normal(size=(3, 3)) * 0.3, gen.normal(size=(2, 3)) * 0.3, gen.normal(size=3)
+    delta, r = s @ A + a @ B, s @ c
+    inputs = th.as_tensor(np.concatenate([s, a], axis=1), dtype=th.float32)
+    targets = th.as_tensor(np.concatenate([delta, r[:, None]], axis=1), dtype=th.float32)
+    th.manual_seed(0)
+    ensemble = GaussianEnsemble(5, 4, n_members=3, n_elites=2, hidden=(64, 64), weight_decays=(0.0, 0.0, 0.0))
+    result = ensemble.fit(inputs, targets, np.random.default_rng(1), batch_size=128, max_epochs=60)
+    assert bool(ensemble.trained) and len(set(ensemble.elites.tolist())) == 2
+    assert result["holdout_mse"] < 0.02 * float(targets.var(dim=0).mean())  # the targets' variance is about 1
+    test = th.as_tensor(np.concatenate([gen.normal(size=(200, 3)), gen.uniform(-1, 1, (200, 2))], 1), dtype=th.float32)
+    truth = th.cat(
+        [
+            test[:, :3] @ th.as_tensor(A, dtype=th.float32) + test[:, 3:] @ th.as_tensor(B, dtype=th.float32),
+            (test[:, :3] @ th.as_tensor(c, dtype=th.float32))[:, None],
+        ],
+        dim=1,
+    )
+    mean = ensemble(test)[0][ensemble.elites].mean(dim=0)
+    assert float((mean - truth).square().mean().detach()) < 0.05
+
+
+@pytest.fixture(scope="module")
+def combo_model(random_collected: Path) -> DORA:
+    kwargs = {**TINY_DORA, "encoder_steps": 10}
+    combo = dict(rollout_batch_size=64, rollout_length=3, rollout_freq=5, dynamics_hidden=[16], dynamics_max_epochs=3)
+    model = DORA(dataset=random_collected, learner="combo", learner_kwargs=combo, **kwargs)
+    model.learn(6)
+    return model
+
+
+def test_rollouts_hold_z_and_stop_at_the_termination_function(combo_model: DORA) -> None:
+    learner = combo_model._learner
+    labels = combo_model._labels
+    # Never terminating: every start state rolls for rollout_length steps, z and the critics' z held.
+    learner._termination = lambda next_obs: th.zeros(len(next_obs), dtype=th.bool)
+    learner._buffer, learner._buffer_size, learner._buffer_next = None, 0, 0
+    assert learner.rollout(combo_model, labels) == 64 * 3
+    buffer = learner._buffer
+    steps = [slice(64 * k, 64 * (k + 1)) for k in range(3)]
+    assert th.equal(buffer["observations"][steps[1]], buffer["next_observations"][steps[0]])
+    assert th.equal(buffer["z"][steps[2]], buffer["z"][steps[0]]) and not buffer["terminated"][: 64 * 3].any()
+    # Terminating where the first coordinate of s' is positive: those rollouts stop there.
+    learner._termination = lambda next_obs: next_obs[:, 0] > 0
+    learner._buffer, learner._buffer_size, learner._buffer_next = None, 0, 0
+    added = learner.rollout(combo_model, labels)
+    buffer = learner._buffer
+    first = buffer["terminated"][:64].bool()
+    assert bool(th.equal(first, buffer["next_observations"][:64, 0] > 0)) and 0 < int(first.sum()) < 64
+    survivors = int((~first).sum())
+    assert th.equal(buffer["observations"][64 : 64 + survivors], buffer["next_observations"][:64][~first])
+    assert added <= 64 + survivors * 2
+
+
+def test_combo_trains_saves_and_resumes_without_retraining_its_dynamics(
+    combo_model: DORA, random_collected: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    assert combo_model.num_timesteps == 6 and bool(combo_model.dynamics.trained)
+    assert combo_model._learner._buffer_size > 0
+    combo_model.save(tmp_path / "combo.zip")
+    loaded = DORA.load(tmp_path / "combo.zip", dataset=random_collected)
+    saved, restored = combo_model.dynamics.state_dict(), loaded.dynamics.state_dict()
+    assert all(th.equal(saved[k], restored[k]) for k in saved)
+    obs = np.zeros((1, *combo_model.observation_space.shape), dtype=np.float32)
+    assert np.array_equal(combo_model.predict(obs)[0], loaded.predict(obs)[0])
+
+    def no_refit(*args, **kwargs):
+        raise AssertionError("the dynamics were trained again")
+
+    monkeypatch.setattr(GaussianEnsemble, "fit", no_refit)
+    loaded.learn(3, reset_num_timesteps=False)
+    assert loaded.num_timesteps == 9 and loaded._learner._buffer_size > 0  # refilled by a rollout

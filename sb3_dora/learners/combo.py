@@ -26,6 +26,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import TYPE_CHECKING, ClassVar
 
+import numpy as np
 import torch as th
 from stable_baselines3.common.utils import polyak_update
 
@@ -49,6 +50,8 @@ class COMBO(OfflineLearner):
     :param n_members: dynamics ensemble members (7)
     :param n_elites: members sampled from (5)
     :param dynamics_hidden: hidden layer sizes of each member (4 x 200)
+    :param dynamics_weight_decays: L2 weight of each dynamics layer (None: the reference's 2.5e-5, 5e-5, 7.5e-5,
+        7.5e-5, 1e-4 for 4 hidden layers, else evenly spaced from 2.5e-5 to 1e-4)
     :param dynamics_lr: Adam learning rate of the dynamics (1e-3)
     :param dynamics_batch_size: transitions per dynamics step (256)
     :param dynamics_max_epochs: an upper bound of the dynamics' epochs (None: until early stopping, as the
@@ -67,6 +70,7 @@ class COMBO(OfflineLearner):
         n_members: int = 7,
         n_elites: int = 5,
         dynamics_hidden: Sequence[int] = (200, 200, 200, 200),
+        dynamics_weight_decays: Sequence[float] | None = None,
         dynamics_lr: float = 1e-3,
         dynamics_batch_size: int = 256,
         dynamics_max_epochs: int | None = None,
@@ -83,6 +87,11 @@ class COMBO(OfflineLearner):
         self.model_retain_epochs = int(model_retain_epochs)
         self.n_members, self.n_elites = int(n_members), int(n_elites)
         self.dynamics_hidden = [int(h) for h in dynamics_hidden]
+        if dynamics_weight_decays is None:
+            n_layers = len(self.dynamics_hidden) + 1
+            reference = [2.5e-5, 5e-5, 7.5e-5, 7.5e-5, 1e-4]
+            dynamics_weight_decays = reference if n_layers == 5 else np.linspace(2.5e-5, 1e-4, n_layers).tolist()
+        self.dynamics_weight_decays = [float(w) for w in dynamics_weight_decays]
         self.dynamics_lr = float(dynamics_lr)
         self.dynamics_batch_size = int(dynamics_batch_size)
         self.dynamics_max_epochs = dynamics_max_epochs
@@ -97,7 +106,12 @@ class COMBO(OfflineLearner):
     def init_networks(self, model: DORA) -> None:
         obs_dim, act_dim = model.policy.obs_dim, model.policy.act_dim
         model.dynamics = GaussianEnsemble(
-            obs_dim + model.latent_dim + act_dim, obs_dim + 1, self.n_members, self.n_elites, self.dynamics_hidden
+            obs_dim + model.latent_dim + act_dim,
+            obs_dim + 1,
+            self.n_members,
+            self.n_elites,
+            self.dynamics_hidden,
+            self.dynamics_weight_decays,
         ).to(model.device)
 
     def setup(self, model: DORA, labels: dict[str, th.Tensor]) -> bool:

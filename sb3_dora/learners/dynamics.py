@@ -116,7 +116,8 @@ class GaussianEnsemble(nn.Module):
         order = rng.permutation(n)
         holdout, train = order[:n_holdout], order[n_holdout:]
         self.input_mean.copy_(inputs[train].mean(dim=0))
-        self.input_std.copy_(inputs[train].std(dim=0).clamp(min=1e-12))  # the reference's StandardScaler floor
+        std = inputs[train].std(dim=0)
+        self.input_std.copy_(th.where(std < 1e-12, th.ones_like(std), std))  # a constant input is left unscaled
         hold_in, hold_target = inputs[holdout], targets[holdout]
         optimizer = th.optim.Adam(self.parameters(), lr=lr)
         bootstraps = rng.integers(len(train), size=(self.n_members, len(train)))  # one resample per member
