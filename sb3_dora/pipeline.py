@@ -165,7 +165,7 @@ def resolve_settings(
     if preset not in presets:
         raise ValueError(f"Unknown preset {preset!r}: {config_path} defines {', '.join(presets) or 'none'}.")
     chosen = copy.deepcopy(presets[preset])
-    keys = {"env", "seeds", "methods", "collect", "dora", "evaluate", "checkpoint"}
+    keys = {"env", "seeds", "methods", "method_overrides", "collect", "dora", "evaluate", "checkpoint"}
     unknown = sorted(set(chosen) - keys)
     if unknown:
         raise ValueError(f"Preset {preset!r} has unknown keys {unknown}: use {', '.join(sorted(keys))}.")
@@ -196,6 +196,11 @@ def resolve_settings(
         resolved = resolve_methods({m: own.get(m) or {} for m in methods}, registry, "--methods")
     else:
         resolved = resolve_methods(chosen.get("methods") or ["dora"], registry, f"Preset {preset!r}")
+    overrides = chosen.get("method_overrides") or {}
+    unknown = sorted(set(overrides) - set(registry))
+    if unknown:
+        raise ValueError(f"Preset {preset!r}: method_overrides names unknown method(s) {', '.join(unknown)}.")
+    resolved = {name: merge(entries, overrides.get(name) or {}) for name, entries in resolved.items()}
     return {
         "env_id": env_id,
         "preset": preset,

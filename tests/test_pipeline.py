@@ -219,3 +219,12 @@ def test_a_methods_per_env_entries_apply_to_that_env_only() -> None:
         kwargs = pipeline.method_settings(settings, "dora-edac")
         assert kwargs["learner"] == "edac" and kwargs["learner_kwargs"] == {"n_critics": n_critics, "eta": 1.0}
         assert "per_env" not in kwargs and kwargs["batch_size"] == 128  # the preset's entries stay
+
+
+def test_a_presets_method_overrides_apply_to_the_methods_that_run() -> None:
+    settings = pipeline.resolve_settings(None, "quickstart", methods=["dora", "dora-combo"])
+    combo = pipeline.method_settings(settings, "dora-combo")["learner_kwargs"]
+    assert combo["rollout_batch_size"] == 5000 and combo["real_ratio"] == 0.5  # replaced, and kept
+    assert "learner_kwargs" not in pipeline.method_settings(settings, "dora")
+    walker = pipeline.resolve_settings("DoraWalkerGravity-v0", "quickstart", methods=["dora-combo"])
+    assert pipeline.method_settings(walker, "dora-combo")["learner_kwargs"]["rollout_length"] == 1

@@ -104,6 +104,20 @@ methods:
       DoraHopperGravity-v0:
         learner_kwargs:
           n_critics: 50
+  # DORA's encoder with COMBO instead of CQL (paper Table 7), OfflineRL-Kit's COMBO defaults: half real, half
+  # model rollouts of length 5 (1 for Walker2d) from 50,000 real states every 1000 steps, a 7-member dynamics
+  # ensemble conditioned on z; the conservative term is DORA's CQL weight and sampled actions.
+  dora-combo:
+    learner: combo
+    learner_kwargs:
+      real_ratio: 0.5
+      rollout_freq: 1000
+      rollout_batch_size: 50000
+      rollout_length: 5
+    per_env:
+      DoraWalkerGravity-v0:
+        learner_kwargs:
+          rollout_length: 1
 
 # Named presets of `sb3-dora run` (and of `python -m sb3_dora.zoo --preset NAME`): each replaces entries of the
 # env's settings above. rl-zoo ignores this key (it is not an env id).
@@ -113,6 +127,7 @@ methods:
 #             method's entries for this preset only
 #   collect:  tasks and transitions per task of the behaviour data; sac: entries replacing zoo_configs/sac.yml's
 #   dora:     entries replacing the env's DORA settings above
+#   method_overrides: method name -> entries replacing that method's for this preset, whichever methods run
 #   evaluate: protocols (sb3_dora.evaluation.PROTOCOLS) and episodes per test task
 #   checkpoint: every_steps / every_minutes of the trainings' checkpoints (default 10000 / 10; not part of a
 #             run's identity; --checkpoint-every-steps / --checkpoint-every-minutes replace them)
@@ -136,6 +151,13 @@ presets:
       cql_n_actions: 4
       policy_kwargs:
         net_arch: [64, 64]
+    # The learners of Table 7 at the quickstart's budget (when --methods names them).
+    method_overrides:
+      dora-combo:
+        learner_kwargs:
+          rollout_batch_size: 5000
+          dynamics_hidden: [64, 64, 64, 64]
+          dynamics_max_epochs: 30
     evaluate:
       # ns10 as well: the quickstart policy's episodes are short, a change every 10 steps shows in them.
       protocols: [iid, ood, ns50, ns10]
