@@ -13,9 +13,7 @@ Training is offline and in two stages (paper, Algorithm 1):
 from __future__ import annotations
 
 import io
-import math
 import os
-import time
 from collections.abc import Callable, Iterable
 from contextlib import nullcontext
 from pathlib import Path
@@ -24,8 +22,6 @@ from typing import Any, ClassVar, TypeVar
 import numpy as np
 import torch as th
 from gymnasium import spaces
-from stable_baselines3.common.base_class import BaseAlgorithm
-from stable_baselines3.common.callbacks import BaseCallback, CallbackList, ConvertCallback
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback
 from stable_baselines3.common.utils import configure_logger
@@ -37,6 +33,7 @@ from sb3_dora.dora.policies import DoraPolicy, DoraState
 from sb3_dora.encoders.base import resolve_encoder_class
 from sb3_dora.encoders.dora import DoraEncoder
 from sb3_dora.learners import Batch, make_learner
+from sb3_dora.offline import OfflineAlgorithm
 
 SelfDORA = TypeVar("SelfDORA", bound="DORA")
 
@@ -48,27 +45,7 @@ PRECISIONS = ("float32", "bfloat16")
 AUTHORS_BUFFER_START = 20_000
 
 
-class _GradientStepProgressBar(BaseCallback):
-    """A progress bar over gradient steps: SB3's counts env steps through the training env, which DORA lacks."""
-
-    def __init__(self) -> None:
-        super().__init__()
-        self.bar: tqdm | None = None
-
-    def _on_step(self) -> bool:
-        if self.bar is None:  # opened at the first CQL step, after the encoder stage's own bar
-            self.bar = tqdm(
-                total=self.locals["total_timesteps"] - self.model.num_timesteps + 1, desc="CQL", unit="step"
-            )
-        self.bar.update(1)
-        return True
-
-    def _on_training_end(self) -> None:
-        if self.bar is not None:
-            self.bar.close()
-
-
-class DORA(BaseAlgorithm):
+class DORA(OfflineAlgorithm):
     """DORA, trained offline from one dataset per training task.
 
     :param policy: ``"MlpPolicy"`` or a :class:`DoraPolicy` subclass
@@ -228,10 +205,7 @@ class DORA(BaseAlgorithm):
         self.encoder_steps_done = 0
         # Training state that a save carries (see save): the logged sums since the last dump, the dumps made,
         # and, in a loaded model only, the random states and the encoder stage's buffers to restore.
-        self._log_sums: dict[str, th.Tensor] = {}
-        self._log_count = 0
-        self._n_dumps = 0
-        self._random_state: dict[str, Any] | None = None
+        self._init_training_state()
         self._encoder_state: dict[str, Any] | None = None
         self.dataset: MultiTaskDataset | None = None
         self._labels: dict[str, th.Tensor] | None = None
@@ -324,36 +298,6 @@ class DORA(BaseAlgorithm):
             optimizers.insert(0, "encoder_optimizer")
         return ["policy", *self._learner.saved_modules(), *optimizers], ["log_ent_coef"]
 
-    def _init_callback(self, callback: MaybeCallback, progress_bar: bool = False) -> BaseCallback:
-        if isinstance(callback, list):
-            callback = CallbackList(callback)
-        if not isinstance(callback, BaseCallback):
-            callback = ConvertCallback(callback)
-        if progress_bar:
-            callback = CallbackList([callback, _GradientStepProgressBar()])
-        callback.init_callback(self)
-        return callback
-
-    def _setup_offline_learn(
-        self,
-        total_timesteps: int,
-        callback: MaybeCallback,
-        reset_num_timesteps: bool,
-        tb_log_name: str,
-        progress_bar: bool,
-    ) -> tuple[int, BaseCallback]:
-        # BaseAlgorithm._setup_learn resets the env to start collecting; offline, nothing is collected.
-        self.start_time = time.time_ns()
-        if reset_num_timesteps:
-            self.num_timesteps = 0
-        else:
-            total_timesteps += self.num_timesteps
-        self._total_timesteps = total_timesteps
-        self._num_timesteps_at_start = self.num_timesteps
-        if not self._custom_logger:
-            self._logger = configure_logger(self.verbose, self.tensorboard_log, tb_log_name, reset_num_timesteps)
-        return total_timesteps, self._init_callback(callback, progress_bar)
-
     # -------------------------------------------------------------------------------------------- learning
 
     def learn(
@@ -418,68 +362,16 @@ class DORA(BaseAlgorithm):
                 if log_interval > 0 and self.num_timesteps % log_interval == 0:
                     self._dump("train")
                 if checkpointer is not None:
-                    checkpointer.after_step(f"CQL step {self.num_timesteps}")
+                    checkpointer.after_step(f"{self._stage()[0]} step {self.num_timesteps}")
             if self._log_count:
                 self._dump("train")
         callback.on_training_end()
         return self
 
-    def _autocast(self) -> th.autocast:
-        """Mixed precision of the forward passes: bfloat16 matmuls with ``precision="bfloat16"``, else a no-op."""
-        return th.autocast(self.device.type, dtype=th.bfloat16, enabled=self.precision == "bfloat16")
-
-    def _checkpointer(
-        self, path: str | os.PathLike | None, on_write: Callable[[Path], None] | None = None
-    ) -> Checkpointer | None:
-        if path is None:
-            return None
-        return Checkpointer(
-            path, self._checked_save, self.checkpoint_every_steps, self.checkpoint_every_minutes, on_write
-        )
-
-    def _accumulate(self, logs: dict[str, th.Tensor]) -> None:
-        """Add one step's logs to the sums of the next dump (kept in the model, so a checkpoint carries them).
-
-        No value is read back here: a per-step check would wait for the device at every step. A non-finite
-        loss makes its sum non-finite, and the sums are checked before anything is written from them (each
-        dump, each checkpoint, the end of each stage).
-        """
-        for key, value in logs.items():
-            self._log_sums[key] = self._log_sums.get(key, 0.0) + value
-        self._log_count += 1
-
-    def _check_finite(self, stage: str, step: int) -> None:
-        """:raises FloatingPointError: naming the steps and values, when a loss since the last dump was NaN or
-        infinite."""
-        if not self._log_sums:
-            return
-        values = th.stack([th.as_tensor(v).reshape(()) for v in self._log_sums.values()])
-        if bool(th.isfinite(values).all()):
-            return
-        bad = {k: float(v) for k, v in self._log_sums.items() if not math.isfinite(float(v))}
-        first = step - self._log_count + 1
-        steps = f"step {step}" if first == step else f"steps {first}-{step}"
-        raise FloatingPointError(
-            f"{stage} {steps}: the loss became non-finite ({', '.join(bad)}); lower the learning rate or check "
-            "the data."
-        )
-
-    def _dump(self, prefix: str, step: int | None = None) -> None:
-        self._check_finite("encoder" if prefix == "encoder" else "CQL", self.num_timesteps if step is None else step)
-        for key, total in self._log_sums.items():
-            self.logger.record(f"{prefix}/{key}", float(total) / self._log_count)
-        self.logger.record(f"{prefix}/n_updates", self._n_updates if prefix == "train" else step)
-        self.logger.dump(step=self.num_timesteps if step is None else step)
-        self._log_sums, self._log_count = {}, 0
-        self._n_dumps += 1
-
-    def _checked_save(self, path: Path) -> None:
-        """A checkpoint: never one of a model whose losses went non-finite since the last dump."""
+    def _stage(self) -> tuple[str, int]:
         if self.encoder_trained:
-            self._check_finite("CQL", self.num_timesteps)
-        else:
-            self._check_finite("encoder", self.encoder_steps_done)
-        self.save(path)
+            return self.learner.upper(), self.num_timesteps
+        return "encoder", self.encoder_steps_done
 
     def train_encoder(
         self,
@@ -556,27 +448,12 @@ class DORA(BaseAlgorithm):
         :param exclude: attributes not to save
         :param include: attributes to save although excluded by default
         """
-        self._random_state = {
-            "numpy": self._rng.bit_generator.state,
-            "torch": th.get_rng_state(),
-            "cuda": th.cuda.get_rng_state_all() if th.cuda.is_available() else None,
-        }
         if not self.encoder_trained and self.encoder_steps_done > 0:
             self._encoder_state = self.policy.context_encoder.training_state()
         try:
             super().save(path, exclude, include)
-        finally:  # the live model keeps its own state; only a loaded copy restores these
-            self._random_state = self._encoder_state = None
-
-    def _restore_random_state(self) -> None:
-        """Put back the random states a loaded model was saved with (once, when it starts training again)."""
-        state, self._random_state = self._random_state, None
-        if state is None:
-            return
-        self._rng.bit_generator.state = state["numpy"]
-        th.set_rng_state(state["torch"])
-        if state["cuda"] is not None and th.cuda.is_available():
-            th.cuda.set_rng_state_all(state["cuda"])
+        finally:  # the live model keeps its own state; only a loaded copy restores it
+            self._encoder_state = None
 
     @classmethod
     def load(  # type: ignore[override]

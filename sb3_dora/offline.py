@@ -1,0 +1,187 @@
+"""What DORA and Prompt-DT share as offline SB3 algorithms: the learn set-up without an env, the logged sums,
+the NaN check, checkpoints and the random states a save carries.
+
+Training state is part of every save (``save`` is a checkpoint): the numpy and torch random states, the logged
+partial sums and the number of dumps, so that a loaded model trains on as the saved one would have.
+"""
+
+from __future__ import annotations
+
+import io
+import math
+import os
+import time
+from collections.abc import Callable, Iterable
+from pathlib import Path
+from typing import Any
+
+import torch as th
+from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList, ConvertCallback
+from stable_baselines3.common.type_aliases import MaybeCallback
+from stable_baselines3.common.utils import configure_logger
+from tqdm.auto import tqdm
+
+from sb3_dora.checkpoint import Checkpointer
+
+
+class GradientStepProgressBar(BaseCallback):
+    """A progress bar over gradient steps: SB3's counts env steps through the training env, which offline
+    training lacks.
+
+    :param desc: the bar's label, default the name of the model's stage when the bar opens (``CQL``)
+    """
+
+    def __init__(self, desc: str | None = None) -> None:
+        super().__init__()
+        self.desc = desc
+        self.bar: tqdm | None = None
+
+    def _on_step(self) -> bool:
+        if self.bar is None:  # opened at the first CQL step, after the encoder stage's own bar
+            self.bar = tqdm(
+                total=self.locals["total_timesteps"] - self.model.num_timesteps + 1,
+                desc=self.desc or self.model._stage()[0],
+                unit="step",
+            )
+        self.bar.update(1)
+        return True
+
+    def _on_training_end(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+class OfflineAlgorithm(BaseAlgorithm):
+    """An SB3 algorithm trained from offline data: subclasses set ``precision``, ``checkpoint_every_steps``,
+    ``checkpoint_every_minutes`` and a numpy ``_rng``, call :meth:`_init_training_state` in ``__init__``, and
+    name their stages in :meth:`_stage`."""
+
+    def _init_training_state(self) -> None:
+        # Training state that a save carries (see save): the logged sums since the last dump, the dumps made,
+        # and, in a loaded model only, the random states to restore.
+        self._log_sums: dict[str, th.Tensor] = {}
+        self._log_count = 0
+        self._n_dumps = 0
+        self._random_state: dict[str, Any] | None = None
+
+    def _init_callback(self, callback: MaybeCallback, progress_bar: bool = False) -> BaseCallback:
+        if isinstance(callback, list):
+            callback = CallbackList(callback)
+        if not isinstance(callback, BaseCallback):
+            callback = ConvertCallback(callback)
+        if progress_bar:
+            callback = CallbackList([callback, GradientStepProgressBar()])
+        callback.init_callback(self)
+        return callback
+
+    def _setup_offline_learn(
+        self,
+        total_timesteps: int,
+        callback: MaybeCallback,
+        reset_num_timesteps: bool,
+        tb_log_name: str,
+        progress_bar: bool,
+    ) -> tuple[int, BaseCallback]:
+        # BaseAlgorithm._setup_learn resets the env to start collecting; offline, nothing is collected.
+        self.start_time = time.time_ns()
+        if reset_num_timesteps:
+            self.num_timesteps = 0
+        else:
+            total_timesteps += self.num_timesteps
+        self._total_timesteps = total_timesteps
+        self._num_timesteps_at_start = self.num_timesteps
+        if not self._custom_logger:
+            self._logger = configure_logger(self.verbose, self.tensorboard_log, tb_log_name, reset_num_timesteps)
+        return total_timesteps, self._init_callback(callback, progress_bar)
+
+    def _autocast(self) -> th.autocast:
+        """Mixed precision of the forward passes: bfloat16 matmuls with ``precision="bfloat16"``, else a no-op."""
+        return th.autocast(self.device.type, dtype=th.bfloat16, enabled=self.precision == "bfloat16")
+
+    def _checkpointer(
+        self, path: str | os.PathLike | None, on_write: Callable[[Path], None] | None = None
+    ) -> Checkpointer | None:
+        if path is None:
+            return None
+        return Checkpointer(
+            path, self._checked_save, self.checkpoint_every_steps, self.checkpoint_every_minutes, on_write
+        )
+
+    def _accumulate(self, logs: dict[str, th.Tensor]) -> None:
+        """Add one step's logs to the sums of the next dump (kept in the model, so a checkpoint carries them).
+
+        No value is read back here: a per-step check would wait for the device at every step. A non-finite
+        loss makes its sum non-finite, and the sums are checked before anything is written from them (each
+        dump, each checkpoint, the end of each stage).
+        """
+        for key, value in logs.items():
+            self._log_sums[key] = self._log_sums.get(key, 0.0) + value
+        self._log_count += 1
+
+    def _check_finite(self, stage: str, step: int) -> None:
+        """:raises FloatingPointError: naming the steps and values, when a loss since the last dump was NaN or
+        infinite."""
+        if not self._log_sums:
+            return
+        values = th.stack([th.as_tensor(v).reshape(()) for v in self._log_sums.values()])
+        if bool(th.isfinite(values).all()):
+            return
+        bad = {k: float(v) for k, v in self._log_sums.items() if not math.isfinite(float(v))}
+        first = step - self._log_count + 1
+        steps = f"step {step}" if first == step else f"steps {first}-{step}"
+        raise FloatingPointError(
+            f"{stage} {steps}: the loss became non-finite ({', '.join(bad)}); lower the learning rate or check "
+            "the data."
+        )
+
+    def _dump(self, prefix: str, step: int | None = None) -> None:
+        self._check_finite(*self._stage())
+        for key, total in self._log_sums.items():
+            self.logger.record(f"{prefix}/{key}", float(total) / self._log_count)
+        self.logger.record(f"{prefix}/n_updates", self._n_updates if prefix == "train" else step)
+        self.logger.dump(step=self.num_timesteps if step is None else step)
+        self._log_sums, self._log_count = {}, 0
+        self._n_dumps += 1
+
+    def _checked_save(self, path: Path) -> None:
+        """A checkpoint: never one of a model whose losses went non-finite since the last dump."""
+        self._check_finite(*self._stage())
+        self.save(path)
+
+    def _stage(self) -> tuple[str, int]:
+        """:return: the name of the stage that is training and its step count (for messages)."""
+        return type(self).__name__, self.num_timesteps
+
+    def save(
+        self,
+        path: str | os.PathLike | io.BufferedIOBase,
+        exclude: Iterable[str] | None = None,
+        include: Iterable[str] | None = None,
+    ) -> None:
+        """Save the model as an SB3 zip, with the random states and logged sums that let a loaded copy train on
+        exactly as this one would: every save is a checkpoint.
+
+        :param path: the file (or buffer) to write
+        :param exclude: attributes not to save
+        :param include: attributes to save although excluded by default
+        """
+        self._random_state = {
+            "numpy": self._rng.bit_generator.state,
+            "torch": th.get_rng_state(),
+            "cuda": th.cuda.get_rng_state_all() if th.cuda.is_available() else None,
+        }
+        try:
+            super().save(path, exclude, include)
+        finally:  # the live model keeps its own state; only a loaded copy restores it
+            self._random_state = None
+
+    def _restore_random_state(self) -> None:
+        """Put back the random states a loaded model was saved with (once, when it starts training again)."""
+        state, self._random_state = self._random_state, None
+        if state is None:
+            return
+        self._rng.bit_generator.state = state["numpy"]
+        th.set_rng_state(state["torch"])
+        if state["cuda"] is not None and th.cuda.is_available():
+            th.cuda.set_rng_state_all(state["cuda"])
