@@ -14,6 +14,7 @@ from sb3_dora.encoders import (
     FocalEncoder,
     NoContextEncoder,
 )
+from sb3_dora.promptdt import PromptDT, PromptDTPolicy
 
 __version__ = "0.1.0"
 
@@ -26,5 +27,7 @@ __all__ = [
     "EscpEncoder",
     "FocalEncoder",
     "NoContextEncoder",
+    "PromptDT",
+    "PromptDTPolicy",
     "__version__",
 ]

@@ -129,8 +129,9 @@ def run_protocol(
         actions, state = model.predict(obs, state=state, episode_start=episode_start, deterministic=True)
         episode_start = np.zeros(n, dtype=bool)
         live = np.flatnonzero(active)
-        z = _latent_of(model, state[0][live]) if record_latents else None
-        if z is not None:
+        if record_latents:  # a model without a context encoder (Prompt-DT) gets a trace without z columns
+            z = _latent_of(model, state[0][live])
+            z = np.zeros((len(live), 0), dtype=np.float32) if z is None else z
             steps.append(
                 {"run": live, "step": lengths[live].copy(), "task_index": task_index[live].copy()}
                 | {"log_scale": log_scale[live].copy(), "task_changed": changed[live].copy(), "z": z}

@@ -4,7 +4,8 @@ A run lives in one folder::
 
     DIR/run.json                          the resolved settings (a second run with other settings is refused)
     DIR/data/task_XX/                     the offline datasets (``sb3-dora collect``)
-    DIR/models/METHOD/seed_S.zip          one trained model per method and seed (SB3 zip: ``DORA.load``)
+    DIR/models/METHOD/seed_S.zip          one trained model per method and seed (SB3 zip: ``DORA.load``, or
+                                          ``PromptDT.load`` for promptdt)
     DIR/models/METHOD/seed_S.checkpoint.zip  an unfinished training's checkpoint (and ``.checkpoint.prev.zip``)
     DIR/logs/METHOD/seed_S/               training losses: progress.csv, and TensorBoard events if installed
     DIR/eval/METHOD/seed_S_episodes.csv   one row per evaluation episode
@@ -88,6 +89,17 @@ def load_methods(config: str | os.PathLike | None = None) -> dict[str, dict[str,
     return {name: dict(entries or {}) for name, entries in (content.get("methods") or {"dora": {}}).items()}
 
 
+def load_paper_values(config: str | os.PathLike | None = None) -> dict[str, Any]:
+    """The paper's published values of a DORA config (its ``paper:`` section), for the reports.
+
+    :return: study name -> its ``protocol`` and ``values`` (env id -> method -> ``[mean, std]``)
+    """
+    path = Path(config) if config is not None else default_config_path("dora")
+    with open(path) as f:
+        content = yaml.safe_load(f) or {}
+    return dict(content.get("paper") or {})
+
+
 def merge(base: dict[str, Any], replacements: dict[str, Any]) -> dict[str, Any]:
     """``base`` with ``replacements``, nested mappings merged key by key (``policy_kwargs`` keeps its ``net_arch``
     when a method sets its encoder class), anything else replaced.
@@ -125,17 +137,45 @@ def resolve_methods(
     return {name: merge(registry[name], replacements or {}) for name, replacements in chosen.items()}
 
 
-def method_settings(settings: dict[str, Any], method: str) -> dict[str, Any]:
-    """DORA's constructor arguments of one method of a run: the run's ``dora`` with the method's entries, and
-    the method's ``per_env`` entries for the run's env (EDAC's ensemble size differs between families).
+#: The algorithms a method of the registry may name (``algorithm:``, default ``dora``).
+ALGORITHMS = ("dora", "promptdt")
+#: The run's ``dora`` settings that an algorithm other than DORA takes too (the others are DORA's own).
+SHARED_SETTINGS = ("device", "precision", "verbose")
 
+
+def method_settings(settings: dict[str, Any], method: str) -> dict[str, Any]:
+    """The constructor arguments of one method of a run: for DORA's methods, the run's ``dora`` with the method's
+    entries, and the method's ``per_env`` entries for the run's env (EDAC's ensemble size differs between
+    families); a method of another ``algorithm`` (Prompt-DT) gets its own entries and the run's
+    :data:`SHARED_SETTINGS` only.
+
+    :return: the keyword arguments, without ``algorithm`` (see :func:`method_algorithm`)
     :raises ValueError: if the run has no such method
     """
     if method not in settings["methods"]:
         raise ValueError(f"The run has no method {method!r}; its methods are {', '.join(settings['methods'])}.")
     entries = dict(settings["methods"][method])
     per_env = entries.pop("per_env", None) or {}
-    return merge(merge(settings["dora"], entries), per_env.get(settings["env_id"]) or {})
+    algorithm = entries.pop("algorithm", "dora")
+    base = (
+        settings["dora"]
+        if algorithm == "dora"
+        else {k: settings["dora"][k] for k in SHARED_SETTINGS if k in settings["dora"]}
+    )
+    return merge(merge(base, entries), per_env.get(settings["env_id"]) or {})
+
+
+def method_algorithm(settings: dict[str, Any], method: str) -> type:
+    """:return: the algorithm class of one method of a run (:class:`~sb3_dora.DORA` unless it names another).
+
+    :raises ValueError: for an unknown algorithm
+    """
+    from sb3_dora import DORA, PromptDT
+
+    name = settings["methods"].get(method, {}).get("algorithm", "dora")
+    if name not in ALGORITHMS:
+        raise ValueError(f"Method {method!r} names unknown algorithm {name!r}: use one of {', '.join(ALGORITHMS)}.")
+    return {"dora": DORA, "promptdt": PromptDT}[name]
 
 
 def resolve_settings(
@@ -348,22 +388,21 @@ def train_stage(
     :return: the model's path
     :raises ValueError: if the data has not been collected, or the run has no such method
     """
-    from sb3_dora import DORA
     from sb3_dora.checkpoint import load_latest, previous_path, report, resumed_logger
 
     path = model_path(out, method, seed)
     if path.is_file():
         return path
-    kwargs = method_settings(settings, method)
+    kwargs, algorithm = method_settings(settings, method), method_algorithm(settings, method)
     if not (out / "data").is_dir():
         raise ValueError(f"No data in {out / 'data'}: run `sb3-dora run --out {out}` (or its collect stage) first.")
     every = {**DEFAULT_CHECKPOINT, **(settings.get("checkpoint") or {}), **(checkpoint or {})}
     ckpt = checkpoint_path(out, method, seed)
     device = kwargs.get("device", "auto")
-    model, notes = load_latest(ckpt, lambda p: DORA.load(p, device=device, dataset=out / "data"))
+    model, notes = load_latest(ckpt, lambda p: algorithm.load(p, device=device, dataset=out / "data"))
     report(notes)
     if model is None:
-        model = DORA(dataset=out / "data", seed=seed, **kwargs)
+        model = algorithm(dataset=out / "data", seed=seed, **kwargs)
         model.set_logger(configure(str(log_path(out, method, seed)), LOG_FORMATS))
     else:
         model.set_logger(resumed_logger(log_path(out, method, seed), model._n_dumps, LOG_FORMATS))
@@ -400,7 +439,6 @@ def evaluate_stage(
     :return: the episodes CSV and the trace CSV
     :raises ValueError: if that model has not been trained
     """
-    from sb3_dora import DORA
     from sb3_dora.data.dataset import MultiTaskDataset
     from sb3_dora.evaluation import evaluate
 
@@ -412,7 +450,7 @@ def evaluate_stage(
         raise ValueError(
             f"No model {path}: train it first (`sb3-dora train --out {out} --methods {method} --seeds {seed}`)."
         )
-    model = DORA.load(path, device="cpu")
+    model = method_algorithm(settings, method).load(path, device="cpu")
     return_range = MultiTaskDataset.load(out / "data", history_len=model.history_len).return_range()
     spec = settings["evaluate"]
     episodes, trace = evaluate(
@@ -624,7 +662,7 @@ def report_stage(
     :return: the report's path
     :raises ValueError: if a method's seed has not been evaluated
     """
-    from sb3_dora import DORA, plotting
+    from sb3_dora import plotting
     from sb3_dora.diagnostics import behaviour_latents
     from sb3_dora.evaluation import interquartile_means, results_table
 
@@ -652,7 +690,7 @@ def report_stage(
     for method in methods:
         diagnostics[method] = {}
         for seed in seeds:
-            model = DORA.load(model_path(out, method, seed), device="cpu")
+            model = method_algorithm(settings, method).load(model_path(out, method, seed), device="cpu")
             trace = traces[method, seed]
             has_z = model.latent_dim > 0
             points = None
@@ -672,6 +710,38 @@ def report_stage(
     _write_atomic(out / "diagnostics.json", json.dumps(diagnostics, indent=2))
     markdown = _report_markdown(settings, seeds, methods, results, table, diagnostics, figures, policies is not None)
     return _write_atomic(out / "report.md", markdown)
+
+
+#: The learners of the paper's Table 7, as methods of the registry.
+TABLE7_METHODS = ("dora", "dora-edac", "dora-combo")
+
+
+def _learner_table(results: pd.DataFrame, env_id: str) -> list[str]:
+    """The report's Table 7 section: each learner's score in the study's protocol beside the paper's (no lines
+    when the run has fewer than two of the learners or not that protocol)."""
+    study = load_paper_values().get("table7") or {}
+    protocol, paper = study.get("protocol", "ns50"), (study.get("values") or {}).get(env_id, {})
+    rows = results[(results["protocol"] == protocol) & results["method"].isin(TABLE7_METHODS)]
+    present = [m for m in TABLE7_METHODS if m in set(rows["method"])]
+    if len(present) < 2:
+        return []
+    per_seed = rows.groupby(["method", "seed"])["normalized_return"].mean()
+    lines = [
+        f"## Learners (paper Table 7, protocol `{protocol}`)",
+        "",
+        "Normalised return, mean +- std over seeds, DORA's encoder with each offline learner; the paper's value "
+        "(5 seeds) beside ours, where the paper has this env.",
+        "",
+        "| method | ours | paper |",
+        "|---|---|---|",
+    ]
+    for method in present:
+        scores = per_seed.loc[method]
+        std = float(scores.std()) if len(scores) > 1 else 0.0
+        theirs = paper.get(method)
+        cell = "-" if theirs is None else f"{theirs[0]:.1f} +- {theirs[1]:.1f}"
+        lines.append(f"| {method} | {float(scores.mean()):.1f} +- {std:.1f} | {cell} |")
+    return [*lines, ""]
 
 
 def _diagnostic_cell(value: Any) -> str:
@@ -708,6 +778,7 @@ def _report_markdown(
         f"Normalised return: 100 (R - R_min) / (R_max - R_min), R_min = {r_min:.1f} and R_max = {r_max:.1f} "
         "being the lowest and highest finished-episode returns of the offline datasets.",
         "",
+        *_learner_table(results, settings["env_id"]),
         "## Encoder diagnostics",
         "",
         "- probe R2: held-out R2 of a linear probe predicting the true log-parameter u from z on the windows the "
@@ -717,7 +788,7 @@ def _report_markdown(
         "- latency: transitions of the new dynamics seen before z is nearer the new task's mean than the old "
         "one's, median over the changes it followed.",
         "",
-        "Methods without a context encoder (`cql`, `oracle`) have no z and no diagnostics.",
+        "Methods without a context encoder (`cql`, `oracle`, `promptdt`) have no z and no diagnostics.",
         "",
     ]
     columns = sorted({key for method in diagnostics.values() for seed in method.values() for key in seed})

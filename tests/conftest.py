@@ -165,6 +165,29 @@ methods:
     observe_task: true
     policy_kwargs:
       context_encoder_class: NoContextEncoder
+  dora-edac:
+    learner: edac
+    learner_kwargs:
+      n_critics: 3
+  dora-combo:
+    learner: combo
+    learner_kwargs:
+      rollout_batch_size: 32
+      rollout_length: 2
+      rollout_freq: 10
+      dynamics_hidden: [16]
+      dynamics_max_epochs: 2
+  promptdt:
+    algorithm: promptdt
+    context_len: 5
+    prompt_len: 3
+    batch_size_per_task: 4
+    warmup_steps: 5
+    policy_kwargs:
+      hidden: 16
+      n_layers: 1
+      inner: 32
+      reward_net_arch: [16]
 presets:
   tiny:
     env: DoraPendulumGravity-v0

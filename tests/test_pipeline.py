@@ -153,6 +153,38 @@ def test_methods_side_by_side(
     assert "has not run escp" in capsys.readouterr().err
 
 
+def test_the_learners_and_prompt_dt_side_by_side(finished_run: Path, tiny_config: Path, tmp_path: Path) -> None:
+    from sb3_dora import PromptDT
+
+    run = tmp_path / "learners"
+    shutil.copytree(finished_run, run)
+    methods = ["dora", "dora-edac", "dora-combo", "promptdt"]
+    pipeline.run(run, preset="tiny", config=tiny_config, seeds=[0], methods=methods, progress_bar=False)
+    results = pd.read_csv(run / "results.csv")
+    assert list(dict.fromkeys(results["method"])) == methods
+    assert DORA.load(run / "models" / "dora-edac" / "seed_0.zip").policy.n_critics == 3
+    combo = DORA.load(run / "models" / "dora-combo" / "seed_0.zip")
+    assert combo.learner == "combo" and bool(combo.dynamics.trained)
+    promptdt = PromptDT.load(run / "models" / "promptdt" / "seed_0.zip")
+    assert promptdt.num_timesteps == 20 and promptdt.policy.prompt_len == 3
+    report = (run / "report.md").read_text()
+    assert "| DoraPendulumGravity-v0 | promptdt |" in report
+    # Table 7 needs the ns50 protocol, which the tiny preset does not run: the section is left out, not empty.
+    assert "paper Table 7" not in report
+    assert json.loads((run / "diagnostics.json").read_text())["promptdt"]["0"] == {}
+
+
+def test_the_table7_section_sets_the_papers_values_beside_ours() -> None:
+    rows = [
+        {"env_id": "DoraPendulumGravity-v0", "method": m, "protocol": "ns50", "seed": s, "normalized_return": v}
+        for m, s, v in [("dora", 0, 80.0), ("dora", 1, 90.0), ("dora-edac", 0, 50.0), ("cql", 0, 10.0)]
+    ]
+    lines = pipeline._learner_table(pd.DataFrame(rows), "DoraPendulumGravity-v0")
+    assert "| dora | 85.0 +- 7.1 | 97.1 +- 16.9 |" in lines and "| dora-edac | 50.0 +- 0.0 | 93.1 +- 15.3 |" in lines
+    assert not any("cql" in line for line in lines)
+    assert pipeline._learner_table(pd.DataFrame(rows[:2]), "DoraPendulumGravity-v0") == []  # one learner: none
+
+
 def test_an_interrupted_training_goes_on_from_its_checkpoint(
     finished_run: Path, tiny_config: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:

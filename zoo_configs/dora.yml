@@ -118,6 +118,25 @@ methods:
       DoraWalkerGravity-v0:
         learner_kwargs:
           rollout_length: 1
+  # Prompt-DT (sb3_dora.PromptDT), a policy of its own: only device and precision come from the settings above;
+  # the reference's sizes (3 layers, 1 head, width 128) and optimiser; n_timesteps gradient steps as the others.
+  promptdt:
+    algorithm: promptdt
+    context_len: 20
+    prompt_len: 8
+    n_prompt_trajectories: 5
+    batch_size_per_task: 16
+
+# The paper's published values that reports set beside ours (rl-zoo ignores this key). table7: normalised return
+# in non-stationary dynamics (a change every 50 steps), mean +- std over 5 seeds, per learner (the paper's
+# Table 7, appendix "Ablation Studies on Offline RL Algorithms").
+paper:
+  table7:
+    protocol: ns50
+    values:
+      DoraCheetahGravity-v0: {dora: [71.61, 7.56], dora-edac: [73.58, 5.44], dora-combo: [69.16, 7.36]}
+      DoraCheetahDof-v0: {dora: [91.83, 10.57], dora-edac: [89.89, 5.85], dora-combo: [93.04, 7.47]}
+      DoraPendulumGravity-v0: {dora: [97.11, 16.91], dora-edac: [93.12, 15.35], dora-combo: [100.08, 0.05]}
 
 # Named presets of `sb3-dora run` (and of `python -m sb3_dora.zoo --preset NAME`): each replaces entries of the
 # env's settings above. rl-zoo ignores this key (it is not an env id).
@@ -158,6 +177,8 @@ presets:
           rollout_batch_size: 5000
           dynamics_hidden: [64, 64, 64, 64]
           dynamics_max_epochs: 30
+      promptdt:
+        warmup_steps: 1000
     evaluate:
       # ns10 as well: the quickstart policy's episodes are short, a change every 10 steps shows in them.
       protocols: [iid, ood, ns50, ns10]

@@ -1,0 +1,116 @@
+"""Prompt-DT: its data split, the transformer overfitting two tasks, online prediction, save and load."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch as th
+from conftest import ACT_SPACE, OBS_SPACE
+
+from sb3_dora import PromptDT
+from sb3_dora.data import MultiTaskDataset
+from sb3_dora.data.storage import TaskDataset, build_meta
+from sb3_dora.promptdt.promptdt import _Episodes
+
+SMALL = dict(
+    context_len=6,
+    prompt_len=3,
+    batch_size_per_task=16,
+    learning_rate=3e-3,
+    warmup_steps=10,
+    device="cpu",
+    seed=0,
+    policy_kwargs=dict(hidden=32, n_layers=2, inner=64, dropout=0.0, reward_net_arch=[32]),
+)
+
+
+def two_tasks(episodes: int = 8, length: int = 10) -> MultiTaskDataset:
+    """Two tasks whose behaviour differs in sign: a = +-0.8 sin(3 s_0); reward s_0; episode e's states grow with e
+    (so that the best-return episodes are the last ones)."""
+    rng = np.random.default_rng(0)
+    tasks = []
+    for index, sign in ((0, 1.0), (9, -1.0)):
+        n = episodes * length
+        obs = rng.normal(size=(n, 2)) + np.repeat(np.arange(episodes), length)[:, None] * 0.1
+        actions = (sign * 0.8 * np.sin(3 * obs[:, :1])).astype(np.float32)
+        truncated = np.zeros(n, dtype=bool)
+        truncated[length - 1 :: length] = True
+        next_obs = np.roll(obs, -1, axis=0)
+        arrays = {
+            "observations": obs,
+            "actions": actions,
+            "rewards": obs[:, 0].astype(np.float32),
+            "next_observations": next_obs,
+            "terminated": np.zeros(n, dtype=bool),
+            "truncated": truncated,
+        }
+        task = {
+            "index": index,
+            "split": "train",
+            "log_scale": float(sign),
+            "multiplier": 1.5**sign,
+            "parameter": "gravity",
+        }
+        meta = build_meta(
+            arrays, "DoraPendulumGravity-v0", {}, task, OBS_SPACE, ACT_SPACE, {"algorithm": "synthetic", "seed": 0}
+        )
+        tasks.append(TaskDataset(arrays=arrays, meta=meta))
+    return MultiTaskDataset(tasks, history_len=3)
+
+
+def test_the_best_episodes_are_prompts_and_left_out_of_training() -> None:
+    data = two_tasks()
+    episodes = _Episodes(data, n_prompt=5)
+    returns = np.add.reduceat(data.rewards.astype(np.float64), episodes.start)
+    for k in range(2):
+        mine = np.flatnonzero(episodes.task == k)
+        assert len(episodes.prompt[k]) == 5 and len(episodes.train[k]) == 3
+        assert set(episodes.prompt[k]) | set(episodes.train[k]) == set(mine)
+        assert returns[episodes.prompt[k]].min() >= returns[episodes.train[k]].max()
+    # Returns-to-go: the rest of the episode's rewards; the last step's is its own reward.
+    first = slice(0, 10)
+    assert np.allclose(episodes.returns_to_go[first], np.cumsum(data.rewards[first][::-1])[::-1], atol=1e-5)
+    assert episodes.timestep[:12].tolist() == [*range(10), 0, 1]
+    with pytest.raises(ValueError, match=r"Task 0 has 8 episode\(s\): Prompt-DT takes its 8 best"):
+        _Episodes(data, n_prompt=8)
+
+
+def test_prompt_dt_overfits_two_tasks_and_predicts_the_same_after_load(tmp_path: Path) -> None:
+    data = two_tasks()
+    model = PromptDT(dataset=data, **SMALL)
+    th.manual_seed(0)
+    prompt, sequence, target = model._batch()
+    with th.no_grad():
+        before = float(((model.policy.actions(prompt, sequence) - target) ** 2)[sequence["mask"]].mean())
+    model.learn(400)
+    model._rng = np.random.default_rng(123)  # fresh sequences of the training data
+    prompt, sequence, target = model._batch()
+    with th.no_grad():
+        after = float(((model.policy.actions(prompt, sequence) - target) ** 2)[sequence["mask"]].mean())
+    assert after < 0.02 and after < before / 10  # the data's actions have variance about 0.3
+    # Online: an episode of task 9's states, acting step by step; the loaded model acts the same.
+    model.save(tmp_path / "pdt.zip")
+    loaded = PromptDT.load(tmp_path / "pdt.zip")
+    observations = data.observations[data.task_ids == 1][:12]
+    states = [None, None]
+    for t, obs in enumerate(observations):
+        start = np.array([t == 0])
+        a0, states[0] = model.predict(obs[None], states[0], start)
+        a1, states[1] = loaded.predict(obs[None], states[1], start)
+        assert np.array_equal(a0, a1) and np.array_equal(states[0][2], states[1][2])
+    # The state holds the last steps; each return-to-go is the one before minus the reward model's estimate.
+    obs_hist, act_hist, rtg, steps, held = states[0]
+    assert held[0] == model.policy.history_len and steps[0].tolist() == list(range(12 - len(steps[0]), 12))
+    with th.no_grad():
+        estimate = model.policy.reward(*(th.as_tensor(x) for x in (obs_hist[:, -2], act_hist[:, -2], obs_hist[:, -1])))
+    assert rtg[0, -1] == pytest.approx(rtg[0, -2] - float(estimate[0]), abs=1e-5)
+    best = float(np.add.reduceat(data.rewards, _Episodes(data, 5).start).max())
+    assert float(loaded.policy.target_return) == pytest.approx(best, rel=1e-5)
+
+
+def test_a_bad_state_is_named() -> None:
+    model = PromptDT(dataset=two_tasks(), **SMALL)
+    with pytest.raises(ValueError, match="state must be the one returned by the previous predict"):
+        model.predict(np.zeros((1, 2), dtype=np.float32), state=model.policy.initial_state(3))
