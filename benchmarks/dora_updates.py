@@ -25,7 +25,7 @@ import numpy as np
 import torch as th
 from torch.utils.flop_counter import FlopCounterMode
 
-from sb3_dora import DORA
+from sb3_dora import DORA, PromptDT
 from sb3_dora.data import MultiTaskDataset
 from sb3_dora.data.storage import TaskDataset, build_meta
 from sb3_dora.pipeline import load_methods, merge
@@ -36,14 +36,16 @@ PRESETS = {
 }
 
 
-def synthetic_dataset(n_tasks: int = 10, n: int = 5000, obs_dim: int = 17, act_dim: int = 6) -> MultiTaskDataset:
+def synthetic_dataset(
+    n_tasks: int = 10, n: int = 5000, obs_dim: int = 17, act_dim: int = 6, episode_len: int = 1000
+) -> MultiTaskDataset:
     rng = np.random.default_rng(0)
     obs_space = gym.spaces.Box(-np.inf, np.inf, (obs_dim,), np.float64)
     act_space = gym.spaces.Box(-1.0, 1.0, (act_dim,), np.float32)
     tasks = []
     for k in range(n_tasks):
         done = np.zeros(n, dtype=bool)
-        done[999::1000] = True
+        done[episode_len - 1 :: episode_len] = True
         arrays = {
             "observations": rng.normal(size=(n, obs_dim)),
             "actions": rng.uniform(-1, 1, (n, act_dim)).astype(np.float32),
@@ -103,7 +105,7 @@ def method_encoder_rates(data: MultiTaskDataset, device: th.device, seconds: flo
 
 
 def learner_rates(data: MultiTaskDataset, device: th.device, seconds: float, sync, precisions: list[str]) -> None:
-    """Print the offline step's updates per second of every learner at the paper's sizes."""
+    """Print the offline step's updates per second of every learner at the paper's sizes, and Prompt-DT's."""
     from sb3_dora.learners import LEARNERS
 
     print(f"\n{'learner':<8} {'precision':<9} {'critics':>7} {'upd/s':>7}")
@@ -122,6 +124,13 @@ def learner_rates(data: MultiTaskDataset, device: th.device, seconds: float, syn
             labels = model._label_transitions()
             updates = rate(lambda model=model, labels=labels: model._offline_step(labels), seconds, sync)
             print(f"{name:<8} {precision:<9} {model.policy.n_critics:>7} {updates:>7.1f}")
+    # Prompt-DT at the reference's sizes (K = 20, batch 16 per task, 3 layers x 128): episodes of 250 steps, so
+    # that each task has prompt (5 best) and training episodes.
+    episodes = synthetic_dataset(episode_len=250)
+    for precision in precisions:
+        model = PromptDT(dataset=episodes, device=device, seed=0, precision=precision)
+        updates = rate(lambda model=model: model._train_step(), seconds, sync)
+        print(f"{'promptdt':<8} {precision:<9} {'-':>7} {updates:>7.1f}")
 
 
 def main() -> None:

@@ -22,7 +22,8 @@ reused, the report is rebuilt from them.
 Settings come from ``zoo_configs/dora.yml``: the env's entry (the paper's hyperparameters) with a named preset's
 replacements (``quickstart``, ``cpu``, ``paper``, ...), and, for each method the run compares, that method's
 entries of the config's ``methods:`` registry (``dora``, ``dora-nodebias``, ``escp``, ``focal``, ``corro``,
-``cql``, ``oracle``). Methods and seeds may be added to a run folder; its other settings may not change.
+``cql``, ``oracle``, ``dora-edac``, ``dora-combo``, ``promptdt``). Methods and seeds may be added to a run
+folder; its other settings may not change. Where the jobs run is the backend's business (:mod:`sb3_dora.backends`).
 """
 
 from __future__ import annotations

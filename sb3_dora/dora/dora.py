@@ -90,8 +90,9 @@ class DORA(OfflineAlgorithm):
     :param checkpoint_every_minutes: with ``learn(checkpoint_path=...)``, minutes between two checkpoints
         (None: none by time)
     :param learner: the offline learner of stage 2, a name of :data:`sb3_dora.learners.LEARNERS`: ``"cql"``
-        (the paper's, default)
-    :param learner_kwargs: the learner's own hyperparameters (CQL has none beyond this class's ``cql_*``)
+        (the paper's, default), ``"edac"`` or ``"combo"`` (its Table 7)
+    :param learner_kwargs: the learner's own hyperparameters (CQL has none beyond this class's ``cql_*``; see
+        :class:`~sb3_dora.learners.EDAC` and :class:`~sb3_dora.learners.COMBO`)
     :param precision: ``"float32"`` or ``"bfloat16"``: mixed precision of both training stages on CPU and CUDA
         (``torch.autocast``): the matmul-heavy forward passes (and so their backward passes) in bfloat16; the
         master weights, optimizer states, losses, logsumexp, log-probabilities, task means and targets in
