@@ -114,3 +114,16 @@ def test_a_bad_state_is_named() -> None:
     model = PromptDT(dataset=two_tasks(), **SMALL)
     with pytest.raises(ValueError, match="state must be the one returned by the previous predict"):
         model.predict(np.zeros((1, 2), dtype=np.float32), state=model.policy.initial_state(3))
+
+
+def test_a_saved_prompt_dt_trains_on_exactly_as_the_uninterrupted_one(tmp_path: Path) -> None:
+    data = two_tasks()
+    kwargs = {**SMALL, "policy_kwargs": {**SMALL["policy_kwargs"], "dropout": 0.1}}  # the torch RNG in play
+    straight = PromptDT(dataset=data, **kwargs).learn(20)
+    first = PromptDT(dataset=data, **kwargs).learn(10)
+    first.save(tmp_path / "half.zip")
+    resumed = PromptDT.load(tmp_path / "half.zip", dataset=data).learn(10, reset_num_timesteps=False)
+    assert resumed.num_timesteps == 20
+    a, b = straight.policy.state_dict(), resumed.policy.state_dict()
+    assert all(th.equal(a[k], b[k]) for k in a)
+    assert resumed.optimizer.param_groups[0]["lr"] == straight.optimizer.param_groups[0]["lr"]
