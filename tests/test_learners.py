@@ -12,7 +12,7 @@ from conftest import TINY_DORA
 
 from sb3_dora import DORA
 from sb3_dora.dora.policies import EnsembleCritic
-from sb3_dora.learners import make_learner
+from sb3_dora.learners import CQL, Batch, make_learner
 from sb3_dora.learners.cql import cql_penalty
 from sb3_dora.learners.dynamics import GaussianEnsemble
 from sb3_dora.learners.edac import diversity_penalty
@@ -199,3 +199,37 @@ def test_combo_trains_saves_and_resumes_without_retraining_its_dynamics(
     monkeypatch.setattr(GaussianEnsemble, "fit", no_refit)
     loaded.learn(3, reset_num_timesteps=False)
     assert loaded.num_timesteps == 9 and loaded._learner._buffer_size > 0  # refilled by a rollout
+
+
+def test_a_cql_update_by_hand_on_constant_critics(random_collected: Path) -> None:
+    # Critics that ignore their input (weights 0): Q_1 = 1, Q_2 = 2; target critics Q'_1 = 0.5, Q'_2 = 3.
+    # Two transitions, r = (1, 0), the second terminal, gamma 0.9: y = (1 + 0.9 * min(0.5, 3), 0) = (1.45, 0).
+    # TD loss: mean((1 - y)^2) + mean((2 - y)^2) = (0.2025 + 1) / 2 + (0.3025 + 4) / 2 = 2.7525.
+    # The CQL term T logsumexp_a (Q - log d) / T - Q(a_data) does not depend on a constant Q, so the biases'
+    # gradients are the TD loss's alone: 2 mean(Q_k - y) = 0.55 and 2.55; Adam's first step moves each by -lr.
+    kwargs = {**TINY_DORA, "encoder_steps": 0, "gamma": 0.9, "policy_kwargs": dict(net_arch=[])}
+    model = DORA(dataset=random_collected, **kwargs)
+    critic, target = model.policy.critic.net[-1], model.policy.critic_target.net[-1]
+    with th.no_grad():
+        for layer, biases in ((critic, (1.0, 2.0)), (target, (0.5, 3.0))):
+            layer.weight.zero_()
+            layer.bias.copy_(th.tensor(biases).view(2, 1, 1))
+    obs_dim, latent, act_dim = model.policy.obs_dim, model.latent_dim, model.policy.act_dim
+    features = th.zeros(2, obs_dim + latent)
+    batch = Batch(
+        actor_in=features,
+        next_actor_in=features,
+        critic_in=features,
+        next_critic_in=features,
+        actions=th.zeros(2, act_dim),
+        rewards=th.tensor([1.0, 0.0]),
+        not_done=th.tensor([1.0, 0.0]),
+    )
+    logs = CQL().update(model, batch)
+    assert float(logs["td_loss"]) == pytest.approx(2.7525, rel=1e-6)
+    assert float(logs["q_data"]) == pytest.approx(1.5, rel=1e-6)
+    assert critic.bias.grad.flatten().tolist() == pytest.approx([0.55, 2.55], rel=1e-5)
+    lr, tau = model.critic_lr, model.tau
+    assert critic.bias.detach().flatten().tolist() == pytest.approx([1.0 - lr, 2.0 - lr], rel=1e-6)
+    expected_target = [(1 - tau) * 0.5 + tau * (1.0 - lr), (1 - tau) * 3.0 + tau * (2.0 - lr)]
+    assert target.bias.detach().flatten().tolist() == pytest.approx(expected_target, rel=1e-6)
