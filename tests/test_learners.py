@@ -233,3 +233,25 @@ def test_a_cql_update_by_hand_on_constant_critics(random_collected: Path) -> Non
     assert critic.bias.detach().flatten().tolist() == pytest.approx([1.0 - lr, 2.0 - lr], rel=1e-6)
     expected_target = [(1 - tau) * 0.5 + tau * (1.0 - lr), (1 - tau) * 3.0 + tau * (2.0 - lr)]
     assert target.bias.detach().flatten().tolist() == pytest.approx(expected_target, rel=1e-6)
+
+
+@pytest.mark.parametrize(
+    ("learner", "learner_kwargs"),
+    [
+        ("edac", dict(n_critics=3)),
+        ("combo", dict(rollout_batch_size=32, rollout_length=2, dynamics_hidden=[16], dynamics_max_epochs=2)),
+    ],
+)
+def test_the_learners_train_in_bfloat16_and_save_float32(
+    learner: str, learner_kwargs: dict, random_collected: Path, tmp_path: Path
+) -> None:
+    kwargs = {**TINY_DORA, "encoder_steps": 5, "precision": "bfloat16", "policy_kwargs": dict(net_arch=[16])}
+    model = DORA(dataset=random_collected, learner=learner, learner_kwargs=learner_kwargs, **kwargs)
+    logs = []
+    model._accumulate = lambda step_logs: logs.append(step_logs)
+    model.learn(5)
+    assert all(math.isfinite(float(v)) for step in logs[5:] for v in step.values()) and len(logs) == 10
+    model.save(tmp_path / "m.zip")
+    loaded = DORA.load(tmp_path / "m.zip")
+    assert {p.dtype for p in loaded.policy.parameters()} == {th.float32}
+    assert np.isfinite(loaded.predict(np.zeros(9, dtype=np.float32))[0]).all()

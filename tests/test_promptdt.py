@@ -127,3 +127,15 @@ def test_a_saved_prompt_dt_trains_on_exactly_as_the_uninterrupted_one(tmp_path: 
     a, b = straight.policy.state_dict(), resumed.policy.state_dict()
     assert all(th.equal(a[k], b[k]) for k in a)
     assert resumed.optimizer.param_groups[0]["lr"] == straight.optimizer.param_groups[0]["lr"]
+
+
+def test_prompt_dt_trains_in_bfloat16_and_saves_float32(tmp_path: Path) -> None:
+    model = PromptDT(dataset=two_tasks(), **{**SMALL, "precision": "bfloat16"})
+    logs = []
+    model._accumulate = lambda step_logs: logs.append(step_logs)
+    model.learn(5)
+    assert len(logs) == 5 and all(np.isfinite(float(v)) for step in logs for v in step.values())
+    model.save(tmp_path / "m.zip")
+    loaded = PromptDT.load(tmp_path / "m.zip")
+    assert {p.dtype for p in loaded.policy.parameters()} == {th.float32}
+    assert np.isfinite(loaded.predict(np.zeros(2, dtype=np.float32))[0]).all()
