@@ -139,3 +139,13 @@ def test_prompt_dt_trains_in_bfloat16_and_saves_float32(tmp_path: Path) -> None:
     loaded = PromptDT.load(tmp_path / "m.zip")
     assert {p.dtype for p in loaded.policy.parameters()} == {th.float32}
     assert np.isfinite(loaded.predict(np.zeros(2, dtype=np.float32))[0]).all()
+
+
+def test_sb3_evaluate_policy_drives_prompt_dt(random_collected: Path) -> None:
+    import gymnasium as gym
+    from stable_baselines3.common.evaluation import evaluate_policy
+
+    model = PromptDT(dataset=random_collected, **SMALL).learn(3)
+    env = gym.make("DoraPendulumGravity-v0", split="nonstationary")
+    returns, lengths = evaluate_policy(model, env, n_eval_episodes=2, return_episode_rewards=True)
+    assert len(returns) == 2 and all(np.isfinite(returns)) and all(n >= 1 for n in lengths)
