@@ -1,7 +1,12 @@
 """The paper's test protocols: IID, OOD and non-stationary dynamics on each split's 10 test tasks.
 
 Every protocol runs one or more episodes on each of the split's 10 tasks with deterministic actions and no
-pre-collected context (the policy adapts from its own last H transitions, Algorithm 2). In the non-stationary
+pre-collected context (the policy adapts from its own last H transitions, Algorithm 2), except the general OMRL
+setting's ``iid-context`` and ``ood-context``: there a context episode of the task is played first, by the model
+itself acting as in ``iid`` / ``ood`` (the paper says only "a certain policy"; the agent's own policy needs no
+other data and is what a deployed agent would run), from other initial states; z is the mean of the encoder's z
+over that episode's windows, and the test episode acts with it held fixed. Models without a context encoder play
+the test episode as in ``iid`` / ``ood``. In the non-stationary
 protocols the episode starts in task ``k`` and a new task of the split is drawn every ``change_every`` steps
 from the env's seeded RNG. Scores are normalised as in the paper (Table 3):
 ``100 * (R - R_min) / (R_max - R_min)``, with ``R_min`` and ``R_max`` the lowest and highest finished-episode
@@ -30,11 +35,15 @@ class Protocol:
     :param name: short name used in tables (``"iid"``, ``"ns50"``, ...)
     :param split: the split whose 10 tasks are tested
     :param change_every: steps between task changes, None for stationary dynamics
+    :param context: the general OMRL setting (the paper's appendix "Setting of OMRL"): before each test episode
+        a context episode of the same task is played, z is the mean of the encoder's z over its windows, and the
+        test episode acts with that z held fixed (see :func:`run_protocol`)
     """
 
     name: str
     split: str
     change_every: int | None = None
+    context: bool = False
 
 
 #: The paper's protocols: Table 1 (IID, OOD), Table 2 (non-stationary, every 50 steps) and the ablation (10, 30).
@@ -44,7 +53,11 @@ PROTOCOLS: dict[str, Protocol] = {
     "ns50": Protocol("ns50", "nonstationary", 50),
     "ns30": Protocol("ns30", "nonstationary", 30),
     "ns10": Protocol("ns10", "nonstationary", 10),
+    "iid-context": Protocol("iid-context", "iid", context=True),
+    "ood-context": Protocol("ood-context", "ood", context=True),
 }
+#: The context episode of a context protocol starts from this seed offset (other initial states than the test's).
+CONTEXT_SEED_OFFSET = 50_000
 
 
 def normalized_return(returns: np.ndarray | float, r_min: float, r_max: float) -> np.ndarray:
@@ -67,6 +80,12 @@ def _protocol(name: str | Protocol) -> Protocol:
     if name not in PROTOCOLS:
         raise ValueError(f"Unknown protocol {name!r}: the protocols are {', '.join(PROTOCOLS)}.")
     return PROTOCOLS[name]
+
+
+def _has_encoder(model: Any) -> bool:
+    """:return: whether the model infers a z (a context encoder with a latent of at least one dimension)."""
+    encoder = getattr(getattr(model, "policy", None), "context_encoder", None)
+    return encoder is not None and getattr(model, "latent_dim", 0) > 0
 
 
 def _latent_of(model: Any, windows: np.ndarray) -> np.ndarray | None:
@@ -106,6 +125,14 @@ def run_protocol(
         ``task_changed`` and ``z_0 .. z_{d-1}`` (z of the window ending at the step's observation)
     """
     protocol = _protocol(protocol)
+    fixed_z = None
+    if protocol.context and _has_encoder(model):
+        context = Protocol(f"{protocol.name}:context", protocol.split)
+        _, context_trace = run_protocol(
+            model, env_id, context, n_episodes, seed + CONTEXT_SEED_OFFSET, max_episode_steps, record_latents=True
+        )
+        z_cols = [c for c in context_trace.columns if c.startswith("z_")]
+        fixed_z = context_trace.groupby(["task", "episode"], sort=True)[z_cols].mean().to_numpy(np.float32)
     tasks = nonstationary_envs.task_set(env_id, protocol.split)
     runs = [(k, e) for k in range(len(tasks)) for e in range(n_episodes)]
     make_kwargs: dict[str, Any] = {"split": protocol.split, "change_every": protocol.change_every}
@@ -126,11 +153,14 @@ def run_protocol(
     state, episode_start = None, np.ones(n, dtype=bool)
     steps: list[dict[str, np.ndarray]] = []  # the trace, one batch of active episodes per step
     while active.any():
-        actions, state = model.predict(obs, state=state, episode_start=episode_start, deterministic=True)
+        if fixed_z is None:
+            actions, state = model.predict(obs, state=state, episode_start=episode_start, deterministic=True)
+        else:  # the context protocols: the context episode's z, the same at every step
+            actions = model.policy.predict_with_latent(obs, fixed_z)
         episode_start = np.zeros(n, dtype=bool)
         live = np.flatnonzero(active)
         if record_latents:  # a model without a context encoder (Prompt-DT) gets a trace without z columns
-            z = _latent_of(model, state[0][live])
+            z = fixed_z[live] if fixed_z is not None else _latent_of(model, state[0][live])
             z = np.zeros((len(live), 0), dtype=np.float32) if z is None else z
             steps.append(
                 {"run": live, "step": lengths[live].copy(), "task_index": task_index[live].copy()}

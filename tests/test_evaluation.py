@@ -100,3 +100,36 @@ def test_interquartile_mean_and_its_interval() -> None:
     assert spread["iqm_low"] <= spread["iqm"] <= spread["iqm_high"]
     table = results_table(_results({0: [50.0] * 10}), constant)
     assert "(IQM 50.0 [50.0, 50.0])" in table
+
+
+def test_the_context_protocols_hold_the_context_episodes_z(trained_dora, random_collected) -> None:
+    from sb3_dora import DORA
+    from sb3_dora.evaluation import CONTEXT_SEED_OFFSET, Protocol
+
+    env_id = "DoraPendulumGravity-v0"
+    episodes, trace = run_protocol(
+        trained_dora, env_id, "ood-context", seed=3, max_episode_steps=25, record_latents=True
+    )
+    assert (episodes["split"] == "ood").all() and len(trace) == episodes["length"].sum()
+    per_episode = trace.groupby(["task", "episode"])[["z_0", "z_1"]].nunique()
+    assert (per_episode == 1).all().all()  # one z per episode
+    # That z is the mean of z over the context episode: the model acting as in `ood`, from other initial states.
+    _, context = run_protocol(
+        trained_dora,
+        env_id,
+        Protocol("c", "ood"),
+        seed=3 + CONTEXT_SEED_OFFSET,
+        max_episode_steps=25,
+        record_latents=True,
+    )
+    expected = context.groupby(["task", "episode"])[["z_0", "z_1"]].mean().to_numpy()
+    held = trace.groupby(["task", "episode"])[["z_0", "z_1"]].first().to_numpy()
+    np.testing.assert_allclose(held, expected, rtol=1e-6)
+    # A model without a context encoder plays the test episodes as in `ood`.
+    kwargs = dict(
+        latent_dim=0, encoder_steps=0, policy_kwargs=dict(net_arch=[8], context_encoder_class="NoContextEncoder")
+    )
+    cql = DORA(dataset=random_collected, device="cpu", seed=0, **kwargs)
+    with_context, _ = run_protocol(cql, env_id, "ood-context", seed=3, max_episode_steps=25)
+    plain, _ = run_protocol(cql, env_id, "ood", seed=3, max_episode_steps=25)
+    np.testing.assert_array_equal(with_context["return"], plain["return"])

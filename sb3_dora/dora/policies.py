@@ -267,6 +267,20 @@ class DoraPolicy(BasePolicy):
         windows[:, -1] = np.concatenate([observation, last_actions], axis=-1)
         return windows
 
+    def predict_with_latent(self, observation: np.ndarray, z: np.ndarray) -> np.ndarray:
+        """Act with a given z instead of the window's (the general OMRL setting: z inferred from a context
+        episode and held fixed).
+
+        :param observation: ``(n_envs, obs_dim)``
+        :param z: ``(n_envs, latent_dim)``
+        :return: the deterministic actions ``tanh(mean)``, in the action space's bounds
+        """
+        self.set_training_mode(False)
+        obs = th.as_tensor(np.asarray(observation, dtype=np.float32).reshape(-1, self.obs_dim), device=self.device)
+        with th.no_grad():
+            scaled = self.actor(th.cat([obs, th.as_tensor(z, device=self.device, dtype=th.float32)], dim=-1))
+        return self.unscale_action(scaled.cpu().numpy()).astype(np.float32)
+
     def predict(
         self,
         observation: np.ndarray,
