@@ -95,3 +95,35 @@ def test_replay_order_and_growing_buffer(dataset: MultiTaskDataset) -> None:
     assert dataset.replay_order().tolist() == [0, 1, 2, 8, 9, 10, 11, 3, 4, 5, 6, 7]
     t = dataset.sample_indices(500, np.random.default_rng(0), buffer_size=5)
     assert set(t) == {0, 1, 2, 8, 9}
+
+
+def test_a_subset_keeps_whole_tasks_and_part_of_their_data() -> None:
+    from conftest import synthetic_task
+
+    tasks = [synthetic_task(k, [4, 6, 5, 5], [True, True, True, False], base=1000.0 * k) for k in (0, 3, 7)]
+    data = MultiTaskDataset(tasks, history_len=3)
+    # Tasks 3 and 7 only: never a transition of task 0, each task's rows as they were.
+    two = data.subset(tasks=[7, 3])
+    assert two.task_indices.tolist() == [3, 7] and len(two) == 40
+    for position, original in enumerate((1, 2)):
+        np.testing.assert_array_equal(
+            two.observations[two.task_ids == position], data.observations[data.task_ids == original]
+        )
+    # Its windows hold only those tasks' states (s_t = 1000 k + t) or the zero padding.
+    firsts = two.windows(np.arange(len(two)))[..., 0]
+    assert np.all((firsts == 0) | ((firsts >= 3000) & (firsts < 3020)) | ((firsts >= 7000) & (firsts < 7020)))
+    # The first half of each task in collection order: 10 of 20 transitions, the second episode cut after 6.
+    half = data.subset(fraction=0.5)
+    assert len(half) == 30 and half.counts.tolist() == [10, 10, 10]
+    np.testing.assert_array_equal(half.observations[:10], data.observations[:10])
+    assert half.tasks[0].meta["episode_returns"] == [4.0, 6.0]  # the finished episodes kept (rewards are 1)
+    # A seeded random half of whole finished episodes (the unfinished last one is never chosen).
+    random_half = data.subset(fraction=0.5, mode="random", seed=1)
+    assert random_half.counts.min() >= 10
+    for task in random_half.tasks:
+        assert sum(task.meta["episode_lengths"]) == len(task.arrays["rewards"])  # whole episodes only
+    assert data.subset(fraction=0.5, mode="random", seed=1).counts.tolist() == random_half.counts.tolist()
+    with pytest.raises(ValueError, match=r"no task\(s\) \[5\]: its tasks are \[0, 3, 7\]"):
+        data.subset(tasks=[5])
+    with pytest.raises(ValueError, match=r"fraction must be in \(0, 1\]"):
+        data.subset(fraction=0.0)

@@ -17,7 +17,7 @@ import gymnasium as gym
 import numpy as np
 
 import nonstationary_envs
-from sb3_dora.data.storage import DatasetError, TaskDataset, load_task_dataset
+from sb3_dora.data.storage import DatasetError, TaskDataset, build_meta, episode_bounds, load_task_dataset
 
 
 def load_task_datasets(path: str | os.PathLike) -> list[TaskDataset]:
@@ -228,6 +228,34 @@ class MultiTaskDataset:
         t = self.sample_indices(batch_size, rng, buffer_size)
         return self.windows(t), self.task_ids[t]
 
+    def subset(
+        self, tasks: Sequence[int] | None = None, fraction: float = 1.0, mode: str = "first", seed: int = 0
+    ) -> MultiTaskDataset:
+        """Some of the tasks and part of each task's data, for the paper's studies (Table 5: half the data;
+        Table 6: 5 or 8 training tasks), taken from the collected data, never collected again.
+
+        :param tasks: indices in the ``train`` split of the tasks to keep (default all)
+        :param fraction: share of each task's transitions to keep, in ``(0, 1]``
+        :param mode: ``"first"`` (default): the first ``fraction`` of each task's transitions in collection order
+            (the earlier, weaker part of the SAC replay buffer; the last episode kept may be cut, as the data's
+            last episode may be); ``"random"``: a seeded random choice of whole finished episodes, in their
+            order, until ``fraction`` of the transitions are kept
+        :param seed: the seed of ``"random"``
+        :return: a new dataset with the same history length and observations
+        :raises ValueError: for unknown task indices, a fraction outside ``(0, 1]`` or an unknown mode
+        """
+        if not 0.0 < fraction <= 1.0:
+            raise ValueError(f"fraction must be in (0, 1], got {fraction}.")
+        if mode not in ("first", "random"):
+            raise ValueError(f"Unknown mode {mode!r}: use 'first' or 'random'.")
+        have = [t.task_index for t in self.tasks]
+        chosen = have if tasks is None else [int(k) for k in tasks]
+        missing = sorted(set(chosen) - set(have))
+        if missing or not chosen:
+            raise ValueError(f"The dataset has no task(s) {missing or chosen}: its tasks are {have}.")
+        kept = [_task_fraction(t, fraction, mode, seed) for t in self.tasks if t.task_index in chosen]
+        return MultiTaskDataset(kept, self.history_len, observe_task=self.observe_task)
+
     def sample_transitions(self, batch_size: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
         """A batch for the policy stage: transitions with the windows ending at ``s_t`` and at ``s_{t+1}``.
 
@@ -248,3 +276,35 @@ class MultiTaskDataset:
             "task_ids": self.task_ids[t],
             "indices": t,
         }
+
+
+def _task_fraction(task: TaskDataset, fraction: float, mode: str, seed: int) -> TaskDataset:
+    """``fraction`` of one task's transitions (see :meth:`MultiTaskDataset.subset`), with its metadata rebuilt."""
+    if fraction == 1.0:
+        return task
+    n = len(task.arrays["rewards"])
+    target = max(1, round(fraction * n))
+    if mode == "first":
+        rows = np.arange(target)
+    else:
+        done = np.logical_or(task.arrays["terminated"], task.arrays["truncated"])
+        bounds = [(s, e) for s, e in episode_bounds(task.arrays["terminated"], task.arrays["truncated"]) if done[e - 1]]
+        if not bounds:
+            raise DatasetError(f"Task {task.task_index} has no finished episode to choose from: use mode='first'.")
+        order = np.random.default_rng([int(seed), task.task_index]).permutation(len(bounds))
+        sizes = np.array([e - s for s, e in bounds])[order]
+        chosen = np.sort(order[: int(np.searchsorted(np.cumsum(sizes), target)) + 1])
+        rows = np.concatenate([np.arange(*bounds[i]) for i in chosen])
+    arrays = {key: value[rows] for key, value in task.arrays.items()}
+    meta = dict(task.meta)
+    meta["collection"] = {**meta["collection"], "subset": {"fraction": fraction, "mode": mode, "seed": int(seed)}}
+    rebuilt = build_meta(
+        arrays,
+        meta["env_id"],
+        meta["env_kwargs"],
+        meta["task"],
+        task.observation_space,
+        task.action_space,
+        meta["collection"],
+    )
+    return TaskDataset(arrays=arrays, meta={**meta, **rebuilt}, path=task.path)
