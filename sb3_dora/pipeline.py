@@ -150,7 +150,8 @@ def method_settings(settings: dict[str, Any], method: str) -> dict[str, Any]:
     families); a method of another ``algorithm`` (Prompt-DT) gets its own entries and the run's
     :data:`SHARED_SETTINGS` only.
 
-    :return: the keyword arguments, without ``algorithm`` (see :func:`method_algorithm`)
+    :return: the keyword arguments, without ``algorithm`` (see :func:`method_algorithm`); an ``n_timesteps``
+        among them is the method's own training budget (Prompt-DT's), replacing the run's
     :raises ValueError: if the run has no such method
     """
     if method not in settings["methods"]:
@@ -395,6 +396,7 @@ def train_stage(
     if path.is_file():
         return path
     kwargs, algorithm = method_settings(settings, method), method_algorithm(settings, method)
+    n_timesteps = int(float(kwargs.pop("n_timesteps", settings["n_timesteps"])))  # a method's own budget
     if not (out / "data").is_dir():
         raise ValueError(f"No data in {out / 'data'}: run `sb3-dora run --out {out}` (or its collect stage) first.")
     every = {**DEFAULT_CHECKPOINT, **(settings.get("checkpoint") or {}), **(checkpoint or {})}
@@ -408,7 +410,7 @@ def train_stage(
     else:
         model.set_logger(resumed_logger(log_path(out, method, seed), model._n_dumps, LOG_FORMATS))
     model.checkpoint_every_steps, model.checkpoint_every_minutes = every["every_steps"], every["every_minutes"]
-    remaining = settings["n_timesteps"] - model.num_timesteps
+    remaining = n_timesteps - model.num_timesteps
     model.learn(
         max(remaining, 0),
         reset_num_timesteps=False,

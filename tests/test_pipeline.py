@@ -258,5 +258,8 @@ def test_a_presets_method_overrides_apply_to_the_methods_that_run() -> None:
     combo = pipeline.method_settings(settings, "dora-combo")["learner_kwargs"]
     assert combo["rollout_batch_size"] == 5000 and combo["real_ratio"] == 0.5  # replaced, and kept
     assert "learner_kwargs" not in pipeline.method_settings(settings, "dora")
+    # Prompt-DT's own budget replaces the run's CQL steps for it alone.
+    promptdt = pipeline.method_settings(pipeline.resolve_settings(None, "quickstart", methods=["promptdt"]), "promptdt")
+    assert promptdt["n_timesteps"] == 5000 and promptdt["context_len"] == 10 and "beta" not in promptdt
     walker = pipeline.resolve_settings("DoraWalkerGravity-v0", "quickstart", methods=["dora-combo"])
     assert pipeline.method_settings(walker, "dora-combo")["learner_kwargs"]["rollout_length"] == 1

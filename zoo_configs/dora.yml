@@ -119,9 +119,11 @@ methods:
         learner_kwargs:
           rollout_length: 1
   # Prompt-DT (sb3_dora.PromptDT), a policy of its own: only device and precision come from the settings above;
-  # the reference's sizes (3 layers, 1 head, width 128) and optimiser; n_timesteps gradient steps as the others.
+  # the reference's sizes (3 layers, 1 head, width 128) and optimiser, and its budget: 5000 iterations x 10 steps
+  # (n_timesteps here replaces the run's CQL budget for this method).
   promptdt:
     algorithm: promptdt
+    n_timesteps: 50000
     context_len: 20
     prompt_len: 8
     n_prompt_trajectories: 5
@@ -177,8 +179,13 @@ presets:
           rollout_batch_size: 5000
           dynamics_hidden: [64, 64, 64, 64]
           dynamics_max_epochs: 30
+      # A paper-size Prompt-DT step takes about 0.5 s on one core (benchmarks/RESULTS.md): a quarter of the
+      # sequences, half the context and 5000 steps keep it to minutes.
       promptdt:
-        warmup_steps: 1000
+        n_timesteps: 5000
+        batch_size_per_task: 4
+        context_len: 10
+        warmup_steps: 500
     evaluate:
       # ns10 as well: the quickstart policy's episodes are short, a change every 10 steps shows in them.
       protocols: [iid, ood, ns50, ns10]
