@@ -111,6 +111,8 @@ def learner_rates(data: MultiTaskDataset, device: th.device, seconds: float, syn
     print(f"\n{'learner':<8} {'precision':<9} {'critics':>7} {'upd/s':>7}")
     for name in LEARNERS:
         for precision in precisions:
+            # COMBO: its dynamics fitted for one epoch first, not timed; its rollouts (every 1000 steps) neither.
+            extra = {"learner_kwargs": {"dynamics_max_epochs": 1}} if name == "combo" else {}
             model = DORA(
                 dataset=data,
                 encoder_steps=0,
@@ -119,10 +121,17 @@ def learner_rates(data: MultiTaskDataset, device: th.device, seconds: float, syn
                 precision=precision,
                 learner=name,
                 **PRESETS["paper"],
+                **extra,
             )
             model.train_encoder(0)
             labels = model._label_transitions()
-            updates = rate(lambda model=model, labels=labels: model._offline_step(labels), seconds, sync)
+            model._learner.setup(model, labels)
+
+            def step(model=model, labels=labels) -> None:
+                model._offline_step(labels)
+                model.num_timesteps += 1  # as learn counts them (COMBO's rollouts are due by this count)
+
+            updates = rate(step, seconds, sync)
             print(f"{name:<8} {precision:<9} {model.policy.n_critics:>7} {updates:>7.1f}")
     # Prompt-DT at the reference's sizes (K = 20, batch 16 per task, 3 layers x 128): episodes of 250 steps, so
     # that each task has prompt (5 best) and training episodes.

@@ -97,6 +97,7 @@ class COMBO(OfflineLearner):
         self.dynamics_max_epochs = dynamics_max_epochs
         self._buffer: dict[str, th.Tensor] | None = None
         self._buffer_size = self._buffer_next = 0
+        self._labels: dict[str, th.Tensor] | None = None
 
     # ----------------------------------------------------------------------------------------- dynamics
 
@@ -117,6 +118,7 @@ class COMBO(OfflineLearner):
     def setup(self, model: DORA, labels: dict[str, th.Tensor]) -> bool:
         dynamics: GaussianEnsemble = model.dynamics
         self._termination = termination_fn(model.dataset.env_id)
+        self._labels = labels  # the rollouts' start states
         if bool(dynamics.trained):
             return False
         obs = labels["observations"].float()
@@ -195,7 +197,7 @@ class COMBO(OfflineLearner):
         policy, n_act = model.policy, model.cql_n_actions
         critic, critic_target = model._critics()
         if self._buffer is None or model.num_timesteps % self.rollout_freq == 0:
-            self.rollout(model, model._labels)
+            self.rollout(model, self._labels)
         n_real = max(1, round(self.real_ratio * len(batch)))
         real = Batch(**{name: getattr(batch, name)[:n_real] for name in Batch.__dataclass_fields__})
         mixed = Batch.concat(real, self._model_batch(model, len(batch) - n_real)) if n_real < len(batch) else real
