@@ -9,7 +9,8 @@ registry that has an encoder (batch 256, H = 8; CORRO's CVAE fitted for one epoc
     python benchmarks/dora_updates.py [--device cpu] [--seconds 10] [--precisions float32,bfloat16] [--compile]
         [--threads N]
 
-Each precision's rates are set against that precision's matmul peak, measured in the same run. ``--compile``
+Each precision's rates are set against that precision's matmul peak, measured in the same run, right after the
+row's updates (the machine's speed drifts during a run). ``--compile``
 adds a row per preset and precision with ``DORA(torch_compile=True)`` (the critics compiled), and the seconds
 its first three steps took (the compilation).
 """
@@ -55,7 +56,9 @@ def synthetic_dataset(
             "truncated": done,
         }
         task = {"index": k, "split": "train", "log_scale": 0.0, "multiplier": 1.0, "parameter": "synthetic"}
-        tasks.append(TaskDataset(arrays, build_meta(arrays, "Synthetic-v0", {}, task, obs_space, act_space, {})))
+        # HalfCheetah-gravity's id: its dimensions, and its termination function (never) for COMBO's rollouts.
+        meta = build_meta(arrays, "DoraCheetahGravity-v0", {}, task, obs_space, act_space, {})
+        tasks.append(TaskDataset(arrays, meta))
     return MultiTaskDataset(tasks)
 
 
@@ -165,7 +168,7 @@ def main() -> None:
         print(f"{precision} matmul 2048^3: {peak:.1f} GFLOP/s")
     print(
         f"{'preset':<7} {'precision':<9} {'compile':>7} {'encoder upd/s':>13} {'CQL upd/s':>10} {'CQL GFLOP/upd':>14}"
-        f" {'CQL GFLOP/s':>12} {'of peak':>8} {'compile s':>9}"
+        f" {'CQL GFLOP/s':>12} {'row peak':>9} {'of peak':>8} {'compile s':>9}"
     )
     for name, preset in PRESETS.items():
         for precision in precisions:
@@ -198,11 +201,13 @@ def main() -> None:
                     model._offline_step(labels)
                 flops = counter.get_total_flops()
                 cql_rate = rate(lambda model=model, labels=labels: model._offline_step(labels), args.seconds, sync)
+                # The machine's speed drifts over a run: each row's peak is measured right after its updates.
+                row_peak = matmul_peak(device, 1.0, sync, dtypes[precision])
                 achieved = flops * cql_rate / 1e9
                 print(
                     f"{name:<7} {precision:<9} {'yes' if compiled else 'no':>7} {encoder_rate:>13.0f} "
-                    f"{cql_rate:>10.1f} {flops / 1e9:>14.3f} {achieved:>12.1f} {achieved / peaks[precision]:>8.0%} "
-                    f"{warm_up if compiled else float('nan'):>9.1f}"
+                    f"{cql_rate:>10.1f} {flops / 1e9:>14.3f} {achieved:>12.1f} {row_peak:>9.1f} "
+                    f"{achieved / row_peak:>8.0%} {warm_up if compiled else float('nan'):>9.1f}"
                 )
     learner_rates(data, device, args.seconds, sync, precisions)
     method_encoder_rates(data, device, args.seconds, sync)
