@@ -94,6 +94,8 @@ def method_encoder_rates(data: MultiTaskDataset, device: th.device, seconds: flo
     """Print the encoder updates per second of each registry method with an encoder."""
     print(f"\n{'method':<14} {'latent_dim':>10} {'encoder upd/s':>13}")
     for name, entries in load_methods().items():
+        if "algorithm" in entries or "learner" in entries:
+            continue  # Prompt-DT has no encoder; DORA with another learner has DORA's
         kwargs = merge(dict(encoder_steps=0, encoder_batch_size=256, policy_kwargs=dict(net_arch=[64])), entries)
         if kwargs["policy_kwargs"].get("context_encoder_class") == "CorroEncoder":
             kwargs = merge(kwargs, dict(policy_kwargs=dict(context_encoder_kwargs=dict(cvae_epochs=1))))
