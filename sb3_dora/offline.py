@@ -13,16 +13,18 @@ import os
 import time
 from collections.abc import Callable, Iterable
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import torch as th
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList, ConvertCallback
-from stable_baselines3.common.type_aliases import MaybeCallback
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback
 from stable_baselines3.common.utils import configure_logger
 from tqdm.auto import tqdm
 
 from sb3_dora.checkpoint import Checkpointer
+
+SelfOffline = TypeVar("SelfOffline", bound="OfflineAlgorithm")
 
 
 class GradientStepProgressBar(BaseCallback):
@@ -54,8 +56,8 @@ class GradientStepProgressBar(BaseCallback):
 
 class OfflineAlgorithm(BaseAlgorithm):
     """An SB3 algorithm trained from offline data: subclasses set ``precision``, ``checkpoint_every_steps``,
-    ``checkpoint_every_minutes`` and a numpy ``_rng``, call :meth:`_init_training_state` in ``__init__``, and
-    name their stages in :meth:`_stage`."""
+    ``checkpoint_every_minutes`` and a numpy ``_rng``, have ``set_dataset(dataset)``, call
+    :meth:`_init_training_state` in ``__init__``, and name their stages in :meth:`_stage`."""
 
     def _init_training_state(self) -> None:
         # Training state that a save carries (see save): the logged sums since the last dump, the dumps made,
@@ -185,3 +187,32 @@ class OfflineAlgorithm(BaseAlgorithm):
         th.set_rng_state(state["torch"])
         if state["cuda"] is not None and th.cuda.is_available():
             th.cuda.set_rng_state_all(state["cuda"])
+
+    @classmethod
+    def load(  # type: ignore[override]
+        cls: type[SelfOffline],
+        path: str | os.PathLike | io.BufferedIOBase,
+        env: GymEnv | None = None,
+        device: th.device | str = "auto",
+        custom_objects: dict[str, Any] | None = None,
+        print_system_info: bool = False,
+        force_reset: bool = True,
+        **kwargs: Any,
+    ) -> SelfOffline:
+        """Load a saved model or checkpoint (no dataset needed to predict).
+
+        :param path: the SB3 zip
+        :param env: optional env (its spaces must match)
+        :param device: where to load it
+        :param custom_objects: SB3's replacements of saved objects
+        :param print_system_info: print the system the model was saved on
+        :param force_reset: SB3's env reset flag
+        :param kwargs: attributes to replace; ``dataset=`` attaches the offline data (``set_dataset``; as rl-zoo3's
+            ``--trained-agent`` passes its config)
+        :return: the model
+        """
+        dataset = kwargs.pop("dataset", None)
+        model = super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)
+        if dataset is not None:
+            model.set_dataset(dataset)
+        return model

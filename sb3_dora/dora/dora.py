@@ -456,35 +456,6 @@ class DORA(OfflineAlgorithm):
         finally:  # the live model keeps its own state; only a loaded copy restores it
             self._encoder_state = None
 
-    @classmethod
-    def load(  # type: ignore[override]
-        cls: type[SelfDORA],
-        path: str | os.PathLike | io.BufferedIOBase,
-        env: GymEnv | None = None,
-        device: th.device | str = "auto",
-        custom_objects: dict[str, Any] | None = None,
-        print_system_info: bool = False,
-        force_reset: bool = True,
-        **kwargs: Any,
-    ) -> SelfDORA:
-        """Load a saved model or checkpoint (no dataset needed to predict).
-
-        :param path: the SB3 zip
-        :param env: optional env (its spaces must match)
-        :param device: where to load it
-        :param custom_objects: SB3's replacements of saved objects
-        :param print_system_info: print the system the model was saved on
-        :param force_reset: SB3's env reset flag
-        :param kwargs: attributes to replace; ``dataset=`` attaches the offline data (as rl-zoo3's
-            ``--trained-agent`` passes its config)
-        :return: the model
-        """
-        dataset = kwargs.pop("dataset", None)
-        model = super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)
-        if dataset is not None:
-            model.set_dataset(dataset)
-        return model
-
     @th.no_grad()
     def _label_transitions(self) -> dict[str, th.Tensor]:
         """Label every transition with ``z_t`` and ``z_{t+1}`` in batched passes of the frozen encoder."""

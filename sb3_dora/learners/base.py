@@ -13,6 +13,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, ClassVar
 
 import torch as th
+from stable_baselines3.common.utils import polyak_update
 
 if TYPE_CHECKING:
     from sb3_dora.dora.dora import DORA
@@ -127,3 +128,11 @@ def actor_and_entropy_step(
     ent_coef_loss.backward()
     model.ent_coef_optimizer.step()
     return {"actor_loss": actor_loss.detach(), "ent_coef": ent_coef.squeeze(), "ent_coef_loss": ent_coef_loss.detach()}
+
+
+def critic_step(model: DORA, critic_loss: th.Tensor) -> None:
+    """One optimizer step of the critics on their loss, then the target critics' Polyak update (rate ``tau``)."""
+    model.critic_optimizer.zero_grad(set_to_none=True)
+    critic_loss.backward()
+    model.critic_optimizer.step()
+    polyak_update(model.policy.critic.parameters(), model.policy.critic_target.parameters(), model.tau)

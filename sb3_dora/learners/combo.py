@@ -28,10 +28,9 @@ from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
 import torch as th
-from stable_baselines3.common.utils import polyak_update
 
-from sb3_dora.learners.base import Batch, OfflineLearner, actor_and_entropy_step
-from sb3_dora.learners.cql import sampled_actions, soft_maximum
+from sb3_dora.learners.base import Batch, OfflineLearner, actor_and_entropy_step, critic_step
+from sb3_dora.learners.cql import data_and_sampled_q, deterministic_target, soft_maximum
 from sb3_dora.learners.dynamics import GaussianEnsemble
 from sb3_dora.learners.termination import termination_fn
 
@@ -194,7 +193,7 @@ class COMBO(OfflineLearner):
     def update(self, model: DORA, batch: Batch) -> dict[str, th.Tensor]:
         """One COMBO step: ``batch`` holds real transitions, of which ``real_ratio * batch_size`` are kept and
         the rest of the batch comes from the model buffer."""
-        policy, n_act = model.policy, model.cql_n_actions
+        n_act = model.cql_n_actions
         critic, critic_target = model._critics()
         if self._buffer is None or model.num_timesteps % self.rollout_freq == 0:
             self.rollout(model, self._labels)
@@ -203,28 +202,15 @@ class COMBO(OfflineLearner):
         mixed = Batch.concat(real, self._model_batch(model, len(batch) - n_real)) if n_real < len(batch) else real
         logs = actor_and_entropy_step(model, mixed, critic)
 
-        with th.no_grad(), model._autocast():
-            # Deterministic backup on the mixed batch: y = r + gamma (1 - d) min_k Q'_k(s', z', a'), a' ~ pi.
-            next_actions = policy.actor.sample(mixed.next_actor_in)[0]
-            next_q = critic_target(th.cat([mixed.next_critic_in, next_actions], dim=-1)).min(dim=0).values
-            target_q = mixed.rewards + model.gamma * mixed.not_done * next_q
-        sampled, sampled_log_density = sampled_actions(model, mixed, n_act)
-
-        all_actions = th.cat([mixed.actions.unsqueeze(0), sampled])  # (1 + 3n, B, |A|)
-        ctx = mixed.critic_in.unsqueeze(0).expand(all_actions.shape[0], -1, -1)
-        with model._autocast():
-            q_all = critic(th.cat([ctx, all_actions], dim=-1).reshape(-1, ctx.shape[-1] + all_actions.shape[-1]))
-        q_all = q_all.view(policy.n_critics, 1 + 3 * n_act, len(mixed))
+        target_q = deterministic_target(model, critic_target, mixed)  # on the mixed batch, as CQL's
+        q_all, sampled_log_density = data_and_sampled_q(model, critic, mixed, n_act)
         q_data = q_all[:, 0]
         td_loss = (q_data - target_q).square().mean(dim=-1).sum()
         # Conservative term: soft maximum at the mixed states, minus Q of the real transitions only.
         soft_max = soft_maximum(model, q_all[:, 1:], sampled_log_density, n_act)
         penalty = soft_max.mean(dim=-1) - q_data[:, :n_real].mean(dim=-1)
         critic_loss = td_loss + model.cql_weight * penalty.sum()
-        model.critic_optimizer.zero_grad(set_to_none=True)
-        critic_loss.backward()
-        model.critic_optimizer.step()
-        polyak_update(policy.critic.parameters(), policy.critic_target.parameters(), model.tau)
+        critic_step(model, critic_loss)
 
         return {
             "actor_loss": logs["actor_loss"],

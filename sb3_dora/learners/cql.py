@@ -17,12 +17,11 @@ The hyperparameters are DORA's own arguments (``cql_weight``, ``cql_temperature`
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import torch as th
-from stable_baselines3.common.utils import polyak_update
 
-from sb3_dora.learners.base import Batch, OfflineLearner, actor_and_entropy_step
+from sb3_dora.learners.base import Batch, OfflineLearner, actor_and_entropy_step, critic_step
 
 if TYPE_CHECKING:
     from sb3_dora.dora.dora import DORA
@@ -74,36 +73,45 @@ def sampled_actions(model: DORA, batch: Batch, n_act: int) -> tuple[th.Tensor, t
     )
 
 
+def deterministic_target(model: DORA, critic_target: Any, batch: Batch) -> th.Tensor:
+    """The deterministic backup ``y = r + gamma (1 - d) min_k Q'_k(s', z', a')``, ``a' ~ pi(.|s', z')``, no entropy
+    term (no gradient)."""
+    with th.no_grad(), model._autocast():
+        next_actions = model.policy.actor.sample(batch.next_actor_in)[0]
+        next_q = critic_target(th.cat([batch.next_critic_in, next_actions], dim=-1)).min(dim=0).values
+        return batch.rewards + model.gamma * batch.not_done * next_q
+
+
+def data_and_sampled_q(model: DORA, critic: Any, batch: Batch, n_act: int) -> tuple[th.Tensor, th.Tensor]:
+    """Q of the data action and of the ``3n`` sampled actions (:func:`sampled_actions`), all at ``(s, z)``, in one
+    fused pass of the critics.
+
+    :return: ``q_all`` ``(n_critics, 1 + 3n, B)`` (the data action first) and the sampled actions' log-densities
+        ``(3n, B)``
+    """
+    sampled, sampled_log_density = sampled_actions(model, batch, n_act)
+    all_actions = th.cat([batch.actions.unsqueeze(0), sampled])  # (1 + 3n, B, |A|)
+    ctx = batch.critic_in.unsqueeze(0).expand(all_actions.shape[0], -1, -1)
+    with model._autocast():
+        q_all = critic(th.cat([ctx, all_actions], dim=-1).reshape(-1, ctx.shape[-1] + all_actions.shape[-1]))
+    return q_all.view(model.policy.n_critics, 1 + 3 * n_act, len(batch)), sampled_log_density
+
+
 class CQL(OfflineLearner):
     """Contextual CQL(H) with SAC's actor and a deterministic backup (no entropy term in the target)."""
 
     name: ClassVar[str] = "cql"
 
     def update(self, model: DORA, batch: Batch) -> dict[str, th.Tensor]:
-        policy, n_act = model.policy, model.cql_n_actions
+        n_act = model.cql_n_actions
         critic, critic_target = model._critics()
         logs = actor_and_entropy_step(model, batch, critic)
-
-        with th.no_grad(), model._autocast():
-            # Deterministic backup: y = r + gamma (1 - d) min_k Q'_k(s', z', a'), a' ~ pi(.|s', z'), no entropy term.
-            next_actions = policy.actor.sample(batch.next_actor_in)[0]
-            next_q = critic_target(th.cat([batch.next_critic_in, next_actions], dim=-1)).min(dim=0).values
-            target_q = batch.rewards + model.gamma * batch.not_done * next_q
-        sampled, sampled_log_density = sampled_actions(model, batch, n_act)
-
-        # One fused pass of both critics over the data action and the 3n sampled actions, all at (s, z).
-        all_actions = th.cat([batch.actions.unsqueeze(0), sampled])  # (1 + 3n, B, |A|)
-        ctx = batch.critic_in.unsqueeze(0).expand(all_actions.shape[0], -1, -1)
-        with model._autocast():
-            q_all = critic(th.cat([ctx, all_actions], dim=-1).reshape(-1, ctx.shape[-1] + all_actions.shape[-1]))
-        q_all = q_all.view(policy.n_critics, 1 + 3 * n_act, len(batch))
+        target_q = deterministic_target(model, critic_target, batch)
+        q_all, sampled_log_density = data_and_sampled_q(model, critic, batch, n_act)
         penalty, q_data = cql_penalty(model, q_all, sampled_log_density, n_act)
         td_loss = (q_data - target_q).square().mean(dim=-1).sum()
         critic_loss = td_loss + model.cql_weight * penalty.sum()
-        model.critic_optimizer.zero_grad(set_to_none=True)
-        critic_loss.backward()
-        model.critic_optimizer.step()
-        polyak_update(policy.critic.parameters(), policy.critic_target.parameters(), model.tau)
+        critic_step(model, critic_loss)
 
         return {
             "actor_loss": logs["actor_loss"],

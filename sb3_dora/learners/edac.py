@@ -21,10 +21,9 @@ from __future__ import annotations
 from typing import TYPE_CHECKING, Any, ClassVar
 
 import torch as th
-from stable_baselines3.common.utils import polyak_update
 from torch import nn
 
-from sb3_dora.learners.base import Batch, OfflineLearner, actor_and_entropy_step
+from sb3_dora.learners.base import Batch, OfflineLearner, actor_and_entropy_step, critic_step
 
 if TYPE_CHECKING:
     from sb3_dora.dora.dora import DORA
@@ -113,10 +112,7 @@ class EDAC(OfflineLearner):
             diversity, q_data = diversity_penalty(policy.critic.net, batch.critic_in, batch.actions)
         td_loss = (q_data - target_q).square().mean(dim=-1).sum()
         critic_loss = td_loss + self.eta * diversity
-        model.critic_optimizer.zero_grad(set_to_none=True)
-        critic_loss.backward()
-        model.critic_optimizer.step()
-        polyak_update(policy.critic.parameters(), policy.critic_target.parameters(), model.tau)
+        critic_step(model, critic_loss)
 
         return {
             "actor_loss": logs["actor_loss"],

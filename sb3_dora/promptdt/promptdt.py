@@ -347,24 +347,6 @@ class PromptDT(OfflineAlgorithm):
     def _stage(self) -> tuple[str, int]:
         return "Prompt-DT", self.num_timesteps
 
-    @classmethod
-    def load(  # type: ignore[override]
-        cls: type[SelfPromptDT],
-        path: str | os.PathLike,
-        env: GymEnv | None = None,
-        device: th.device | str = "auto",
-        custom_objects: dict[str, Any] | None = None,
-        print_system_info: bool = False,
-        force_reset: bool = True,
-        **kwargs: Any,
-    ) -> SelfPromptDT:
-        """Load a saved model or checkpoint (no dataset needed to predict; ``dataset=`` attaches it)."""
-        dataset = kwargs.pop("dataset", None)
-        model = super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)
-        if dataset is not None:
-            model.set_dataset(dataset)
-        return model
-
     def predict(
         self,
         observation: np.ndarray,
