@@ -138,6 +138,44 @@ def _cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_experiment(args: argparse.Namespace) -> int:
+    from sb3_dora import experiments
+
+    if args.list:
+        for name, spec in experiments.load_experiments(args.experiments).items():
+            print(f"{name:14} {spec.get('title', '')} ({spec.get('source', '-')})")
+        return 0
+    if args.name is None or args.out is None:
+        raise ValueError("name an experiment and a folder: sb3-dora experiment NAME --out DIR (--list shows them)")
+    checkpoint = {
+        key: value
+        for key, value in (
+            ("every_steps", args.checkpoint_every_steps),
+            ("every_minutes", args.checkpoint_every_minutes),
+        )
+        if value is not None
+    }
+    report = experiments.run_experiment(
+        args.name,
+        args.out,
+        env_id=args.env,
+        preset=args.preset,
+        seeds=args.seeds,
+        n_jobs=args.n_jobs,
+        config=args.config,
+        experiments=args.experiments,
+        progress_bar=not args.no_progress,
+        backend=args.backend,
+        threads=args.threads,
+        ray_address=args.ray_address,
+        precision=args.precision,
+        checkpoint=checkpoint,
+    )
+    print(report.read_text().split("The run's full report")[0].rstrip())
+    print(f"\n{args.name}: {report.resolve()}\ntable: {report.with_suffix('.csv').resolve()}")
+    return 0
+
+
 def _add_backend_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--backend",
@@ -222,6 +260,30 @@ def build_parser() -> argparse.ArgumentParser:
                 "--checkpoint-every-minutes", type=float, default=None, help="minutes between two checkpoints"
             )
         stage.set_defaults(func=_cmd_run)
+
+    experiment = commands.add_parser(
+        "experiment",
+        help="run one of the paper's studies (zoo_configs/experiments.yml: table1 ... omrl-context) with the paper's "
+        "values beside ours",
+    )
+    experiment.add_argument("name", nargs="?", default=None, help="the experiment, e.g. no-debias (--list shows all)")
+    experiment.add_argument("--list", action="store_true", help="list the experiments and exit")
+    experiment.add_argument("--out", default=None, help="the run folder (experiments may share one)")
+    experiment.add_argument("--env", default=None, help="env id (default: the preset's)")
+    experiment.add_argument("--preset", default="quickstart", help="the budget: a preset of zoo_configs/dora.yml")
+    experiment.add_argument("--seeds", type=_int_list, default=None, help="training seeds, e.g. 0,1,2")
+    experiment.add_argument("--config", default=None, help="a DORA config (default: zoo_configs/dora.yml)")
+    experiment.add_argument(
+        "--experiments", default=None, help="an experiments file (default: zoo_configs/experiments.yml)"
+    )
+    experiment.add_argument("--precision", choices=("float32", "bfloat16"), default=None, help="training precision")
+    experiment.add_argument("--n-jobs", type=int, default=2, help="jobs at once")
+    experiment.add_argument("--threads", type=int, default=1, help="torch threads of each job")
+    experiment.add_argument("--checkpoint-every-steps", type=int, default=None, help="steps between checkpoints")
+    experiment.add_argument("--checkpoint-every-minutes", type=float, default=None, help="minutes between checkpoints")
+    experiment.add_argument("--no-progress", action="store_true", help="no progress bars")
+    _add_backend_arguments(experiment)
+    experiment.set_defaults(func=_cmd_experiment)
     return parser
 
 

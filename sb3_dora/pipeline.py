@@ -90,17 +90,6 @@ def load_methods(config: str | os.PathLike | None = None) -> dict[str, dict[str,
     return {name: dict(entries or {}) for name, entries in (content.get("methods") or {"dora": {}}).items()}
 
 
-def load_paper_values(config: str | os.PathLike | None = None) -> dict[str, Any]:
-    """The paper's published values of a DORA config (its ``paper:`` section), for the reports.
-
-    :return: study name -> its ``protocol`` and ``values`` (env id -> method -> ``[mean, std]``)
-    """
-    path = Path(config) if config is not None else default_config_path("dora")
-    with open(path) as f:
-        content = yaml.safe_load(f) or {}
-    return dict(content.get("paper") or {})
-
-
 def merge(base: dict[str, Any], replacements: dict[str, Any]) -> dict[str, Any]:
     """``base`` with ``replacements``, nested mappings merged key by key (``policy_kwargs`` keeps its ``net_arch``
     when a method sets its encoder class), anything else replaced.
@@ -157,6 +146,7 @@ def method_settings(settings: dict[str, Any], method: str) -> dict[str, Any]:
     if method not in settings["methods"]:
         raise ValueError(f"The run has no method {method!r}; its methods are {', '.join(settings['methods'])}.")
     entries = dict(settings["methods"][method])
+    entries.pop("data", None)  # which data it trains on: method_data
     per_env = entries.pop("per_env", None) or {}
     algorithm = entries.pop("algorithm", "dora")
     base = (
@@ -165,6 +155,37 @@ def method_settings(settings: dict[str, Any], method: str) -> dict[str, Any]:
         else {k: settings["dora"][k] for k in SHARED_SETTINGS if k in settings["dora"]}
     )
     return merge(merge(base, entries), per_env.get(settings["env_id"]) or {})
+
+
+#: The keys of a method's ``data:`` entry (a study's part of the collected data, :func:`training_data`).
+DATA_KEYS = ("fraction", "mode", "seed", "tasks")
+
+
+def method_data(settings: dict[str, Any], method: str) -> dict[str, Any] | None:
+    """:return: the ``data:`` entry of one method of a run (``fraction``, ``mode``, ``seed``, ``tasks``: see
+    :meth:`~sb3_dora.data.MultiTaskDataset.subset`), or None when it trains on all the run's data
+    """
+    return settings["methods"][method].get("data") or None
+
+
+def training_data(out: Path, settings: dict[str, Any], method: str) -> Path | Any:
+    """What one method of a run trains on: the run's data folder, or the part of it that the method's ``data:``
+    entry names (:meth:`~sb3_dora.data.MultiTaskDataset.subset`, taken again at each training and resume from the
+    same collected data, so a study never collects anything twice).
+
+    :return: ``out/data``, or a :class:`~sb3_dora.data.MultiTaskDataset`
+    """
+    from sb3_dora.data.dataset import MultiTaskDataset
+
+    spec = method_data(settings, method)
+    if spec is None:
+        return out / "data"
+    unknown = sorted(set(spec) - set(DATA_KEYS))
+    if unknown:
+        raise ValueError(f"Method {method!r}: unknown data keys {unknown}; use {', '.join(DATA_KEYS)}.")
+    return MultiTaskDataset.load(out / "data").subset(
+        spec.get("tasks"), float(spec.get("fraction", 1.0)), spec.get("mode", "first"), int(spec.get("seed", 0))
+    )
 
 
 def method_algorithm(settings: dict[str, Any], method: str) -> type:
@@ -402,10 +423,11 @@ def train_stage(
     every = {**DEFAULT_CHECKPOINT, **(settings.get("checkpoint") or {}), **(checkpoint or {})}
     ckpt = checkpoint_path(out, method, seed)
     device = kwargs.get("device", "auto")
-    model, notes = load_latest(ckpt, lambda p: algorithm.load(p, device=device, dataset=out / "data"))
+    data = training_data(out, settings, method)
+    model, notes = load_latest(ckpt, lambda p: algorithm.load(p, device=device, dataset=data))
     report(notes)
     if model is None:
-        model = algorithm(dataset=out / "data", seed=seed, **kwargs)
+        model = algorithm(dataset=data, seed=seed, **kwargs)
         model.set_logger(configure(str(log_path(out, method, seed)), LOG_FORMATS))
     else:
         model.set_logger(resumed_logger(log_path(out, method, seed), model._n_dumps, LOG_FORMATS))
@@ -722,8 +744,11 @@ TABLE7_METHODS = ("dora", "dora-edac", "dora-combo")
 def _learner_table(results: pd.DataFrame, env_id: str) -> list[str]:
     """The report's Table 7 section: each learner's score in the study's protocol beside the paper's (no lines
     when the run has fewer than two of the learners or not that protocol)."""
-    study = load_paper_values().get("table7") or {}
-    protocol, paper = study.get("protocol", "ns50"), (study.get("values") or {}).get(env_id, {})
+    from sb3_dora.experiments import load_experiments
+
+    study = load_experiments()["table7"]
+    protocol = study["protocols"][0]
+    paper = {m: cells[protocol] for m, cells in (study.get("paper") or {}).get(env_id, {}).items()}
     rows = results[(results["protocol"] == protocol) & results["method"].isin(TABLE7_METHODS)]
     present = [m for m in TABLE7_METHODS if m in set(rows["method"])]
     if len(present) < 2:

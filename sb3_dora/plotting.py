@@ -186,3 +186,55 @@ def plot_debias(points: pd.DataFrame, path: str | os.PathLike, title: str = "", 
     ax.legend(title="behaviour policy", fontsize="small")
     ax.set(xlabel="z_0", ylabel="z_1", title=title or "Debias check: policies in unseen dynamics")
     return _save(fig, path)
+
+
+def plot_study_curve(
+    table: pd.DataFrame, path: str | os.PathLike, title: str = "", xlabel: str = "", xscale: str = "linear"
+) -> Path:
+    """A study's curve (the paper's beta and H ablations): normalised return against the studied value, a line
+    per protocol with the std over seeds as error bars, and the paper's values as hollow markers where it has any.
+
+    :param table: from :func:`sb3_dora.experiments.experiment_table`, with the studied value in column ``x``
+    :param path: the PNG to write
+    :param title: the figure's title
+    :param xlabel: the studied value's name
+    :param xscale: ``"linear"`` or ``"log"``
+    :return: the path written
+    """
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(5, 3.6))
+    for protocol, rows in table.sort_values("x").groupby("protocol", sort=False):
+        line = ax.errorbar(rows["x"], rows["mean"], yerr=rows["std"], marker="o", capsize=3, label=protocol)
+        paper = rows.dropna(subset=["paper_mean"])
+        if len(paper):
+            ax.scatter(paper["x"], paper["paper_mean"], marker="s", facecolors="none", edgecolors=line[0].get_color())
+    ax.set_xscale(xscale)
+    ax.set_xticks(sorted(set(table["x"])), [f"{v:g}" for v in sorted(set(table["x"]))])
+    ax.set(xlabel=xlabel, ylabel="normalised return", title=title)
+    ax.legend(title="protocol (squares: paper)" if table["paper_mean"].notna().any() else "protocol")
+    return _save(fig, path)
+
+
+def plot_study_bars(table: pd.DataFrame, path: str | os.PathLike, title: str = "") -> Path:
+    """A study's bar chart (the paper's ablation bars): a group per protocol, a bar per variant with the std over
+    seeds, and the paper's values as black ticks where it has any.
+
+    :param table: from :func:`sb3_dora.experiments.experiment_table`
+    :param path: the PNG to write
+    :param title: the figure's title
+    :return: the path written
+    """
+    plt = _pyplot()
+    variants, protocols = list(dict.fromkeys(table["variant"])), list(dict.fromkeys(table["protocol"]))
+    width = 0.8 / len(variants)
+    fig, ax = plt.subplots(figsize=(1.2 + 1.4 * len(protocols), 3.6))
+    for i, variant in enumerate(variants):
+        rows = table[table["variant"] == variant].set_index("protocol").loc[protocols]
+        x = np.arange(len(protocols)) + (i - (len(variants) - 1) / 2) * width
+        ax.bar(x, rows["mean"], width, yerr=rows["std"], capsize=3, label=variant)
+        paper = rows["paper_mean"].to_numpy(dtype=float)
+        ax.scatter(x, paper, marker="_", s=200, color="black")  # NaN (no paper value) draws nothing
+    ax.set_xticks(np.arange(len(protocols)), protocols)
+    ax.set(ylabel="normalised return", title=title)
+    ax.legend(fontsize="small")
+    return _save(fig, path)

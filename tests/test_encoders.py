@@ -121,6 +121,26 @@ def test_total_loss_trains_and_authors_variants_differ() -> None:
     assert not th.isclose(paper.detach(), authors.detach())
 
 
+def test_without_the_distortion_loss_only_the_debias_loss_trains_the_encoder() -> None:
+    windows, task_ids = th.randn(16, 4, 5), th.randint(0, 3, (16,))
+    encoder = _encoder(beta=0.5, distortion_weight=0.0)
+    loss, logs = encoder.representation_loss(windows, task_ids)
+    assert logs["distortion_loss"] > 0  # still computed and logged
+    th.testing.assert_close(loss, 0.5 * logs["debias_loss"])
+    loss.backward()
+    debias_only = _encoder(beta=0.5)
+    debias_only.debias_loss(windows, debias_only.prefix_means(windows)).mul(0.5).backward()
+    for ours, theirs in zip(encoder.parameters(), debias_only.parameters(), strict=True):
+        th.testing.assert_close(ours.grad, theirs.grad)
+    # The task means still follow the batches, as with the loss on.
+    with_loss = _encoder(beta=0.5)
+    with_loss.representation_loss(windows, task_ids)
+    th.testing.assert_close(encoder.task_means, with_loss.task_means)
+    assert bool(encoder.task_seen[task_ids].all())
+    with pytest.raises(ValueError, match="distortion_weight must be non-negative"):
+        DoraEncoder(OBS, ACT, distortion_weight=-1.0)
+
+
 def test_bad_encoder_input() -> None:
     encoder = _encoder()
     with pytest.raises(ValueError, match=r"Windows must have shape \(batch, 4, 5\)"):

@@ -13,6 +13,8 @@ from sb3_dora.plotting import (
     latent_scatter_points,
     plot_debias,
     plot_latent_scatter,
+    plot_study_bars,
+    plot_study_curve,
     plot_tracking,
     tracking_points,
     two_dimensional,
@@ -77,3 +79,19 @@ def test_figures_are_written_as_png(tmp_path: Path) -> None:
     for path in paths:
         assert path.read_bytes()[:8] == PNG_SIGNATURE
     assert sorted(p.name for p in tmp_path.rglob("*")) == ["fig3.png", "fig4.png", "fig5.png", "figures"]
+
+
+def test_study_figures_are_written_as_png(tmp_path: Path) -> None:
+    table = pd.DataFrame(
+        {
+            "variant": ["a", "a", "b", "b"],
+            "protocol": ["iid", "ns50"] * 2,
+            "mean": [50.0, 40.0, 60.0, 30.0],
+            "std": [5.0, 4.0, 0.0, 3.0],
+            "paper_mean": [55.0, None, None, None],
+            "x": [0.2, 0.2, 10.0, 10.0],
+        }
+    )
+    curve = plot_study_curve(table, tmp_path / "curve.png", "beta", "beta", "log")
+    bars = plot_study_bars(table, tmp_path / "bars.png", "ablation")
+    assert curve.read_bytes()[:8] == PNG_SIGNATURE and bars.read_bytes()[:8] == PNG_SIGNATURE

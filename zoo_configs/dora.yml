@@ -129,17 +129,6 @@ methods:
     n_prompt_trajectories: 5
     batch_size_per_task: 16
 
-# The paper's published values that reports set beside ours (rl-zoo ignores this key). table7: normalised return
-# in non-stationary dynamics (a change every 50 steps), mean +- std over 5 seeds, per learner (the paper's
-# Table 7, appendix "Ablation Studies on Offline RL Algorithms").
-paper:
-  table7:
-    protocol: ns50
-    values:
-      DoraCheetahGravity-v0: {dora: [71.61, 7.56], dora-edac: [73.58, 5.44], dora-combo: [69.16, 7.36]}
-      DoraCheetahDof-v0: {dora: [91.83, 10.57], dora-edac: [89.89, 5.85], dora-combo: [93.04, 7.47]}
-      DoraPendulumGravity-v0: {dora: [97.11, 16.91], dora-edac: [93.12, 15.35], dora-combo: [100.08, 0.05]}
-
 # Named presets of `sb3-dora run` (and of `python -m sb3_dora.zoo --preset NAME`): each replaces entries of the
 # env's settings above. rl-zoo ignores this key (it is not an env id).
 #   env:      the env id used when the command names none

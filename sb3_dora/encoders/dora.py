@@ -67,6 +67,9 @@ class DoraEncoder(GruWindowEncoder):
     :param authors_distortion: use the authors' code's distortion loss (see the module docstring)
     :param authors_debias: use the authors' code's debias term (see the module docstring)
     :param authors_radius: kernel radius of the authors' distortion loss
+    :param distortion_weight: weight of the distortion loss, 1 in DORA; 0 is the paper's "without distortion loss"
+        ablation (appendix "Ablation Studies on the Losses"), where the loss is still computed and logged and the
+        task means still follow the batches, but no gradient comes from it
     """
 
     def __init__(
@@ -86,6 +89,7 @@ class DoraEncoder(GruWindowEncoder):
         authors_distortion: bool = False,
         authors_debias: bool = False,
         authors_radius: float = 200.0,
+        distortion_weight: float = 1.0,
     ) -> None:
         super().__init__(
             observation_space, action_space, history_len, latent_dim, token_hidden, gru_hidden, token_activation
@@ -95,9 +99,11 @@ class DoraEncoder(GruWindowEncoder):
                 raise ValueError(f"{name} must be positive, got {value!r}.")
         if not 0 < ema_lambda <= 1:
             raise ValueError(f"ema_lambda must lie in (0, 1], got {ema_lambda!r}.")
-        if beta < 0:
-            raise ValueError(f"beta must be non-negative, got {beta!r}.")
+        for name, value in (("beta", beta), ("distortion_weight", distortion_weight)):
+            if not value >= 0:
+                raise ValueError(f"{name} must be non-negative, got {value!r}.")
         self.beta = float(beta)
+        self.distortion_weight = float(distortion_weight)
         self.alpha = float(alpha)
         self.ema_lambda = float(ema_lambda)
         self.latent_std = float(latent_std)
@@ -149,7 +155,7 @@ class DoraEncoder(GruWindowEncoder):
         return (kl * shorter_is_real).sum(-1).mean()
 
     def representation_loss(self, windows: th.Tensor, task_ids: th.Tensor) -> tuple[th.Tensor, dict[str, th.Tensor]]:
-        """``L = L_dist + beta * L_debias`` on one batch.
+        """``L = L_dist + beta * L_debias`` on one batch (``L_dist`` times ``distortion_weight``).
 
         :param windows: shape ``(batch, H, token_dim)``
         :param task_ids: shape ``(batch,)``
@@ -161,5 +167,5 @@ class DoraEncoder(GruWindowEncoder):
         prefixes = self.prefix_means(windows)
         distortion = self.distortion_loss(prefixes[:, -1], task_ids)
         debias = self.debias_loss(windows, prefixes)
-        loss = distortion + self.beta * debias
+        loss = self.distortion_weight * distortion + self.beta * debias
         return loss, {"distortion_loss": distortion.detach(), "debias_loss": debias.detach()}
