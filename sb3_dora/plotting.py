@@ -5,7 +5,9 @@
 - Fig. 4, :func:`tracking_points` / :func:`plot_tracking`: ``z`` and the true parameter along one
   non-stationary episode;
 - Fig. 5, :func:`plot_debias`: windows of two behaviour policies in five unseen dynamics
-  (:func:`sb3_dora.diagnostics.behaviour_latents`), a marker per policy.
+  (:func:`sb3_dora.diagnostics.behaviour_latents`), a marker per policy;
+- the studies' figures (:mod:`sb3_dora.experiments`), :func:`plot_study_curve` (the beta and H ablations) and
+  :func:`plot_study_bars` (the loss ablations, the general OMRL setting).
 
 The windows of Fig. 3 and 4 are those the trained policy met online in the evaluation episodes
 (:func:`sb3_dora.evaluation.run_protocol` with ``record_latents=True``), the setting the encoder serves at test time.
