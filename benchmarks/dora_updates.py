@@ -9,7 +9,8 @@ registry that has an encoder (batch 256, H = 8; CORRO's CVAE fitted for one epoc
     python benchmarks/dora_updates.py [--device cpu] [--seconds 10] [--precisions float32,bfloat16] [--compile]
         [--threads N]
 
-Each precision's rates are set against that precision's matmul peak, measured in the same run, right after the
+The fused critic's matmuls alone, at the CQL step's own shapes, give the ceiling of its largest part. Each
+precision's rates are set against that precision's matmul peak, measured in the same run, right after the
 row's updates (the machine's speed drifts during a run). ``--compile``
 adds a row per preset and precision with ``DORA(torch_compile=True)`` (the critics compiled), and the seconds
 its first three steps took (the compilation).
@@ -18,6 +19,7 @@ its first three steps took (the compilation).
 from __future__ import annotations
 
 import argparse
+import itertools
 import time
 import warnings
 
@@ -77,6 +79,30 @@ def matmul_peak(device: th.device, seconds: float, sync, dtype: th.dtype = th.fl
     a = th.randn(2048, 2048, device=device, dtype=dtype)
     b = th.randn(2048, 2048, device=device, dtype=dtype)
     return rate(lambda: a @ b, seconds, sync) * 2 * 2048**3 / 1e9
+
+
+def critic_matmul_ceiling(
+    device: th.device, seconds: float, sync, dtype: th.dtype, rows: int, in_dim: int, width: int, layers: int
+) -> float:
+    """GFLOP/s of the fused twin critic's matmuls alone at the CQL step's own shapes: per layer the forward
+    product and the two of its backward pass (input and weight gradients), no activation, bias or cast: what the
+    update's largest part could reach if nothing else took time.
+
+    :param rows: rows of the critic's input (``batch * (1 + 3 cql_n_actions)``)
+    """
+    dims = [in_dim, *[width] * layers, 1]
+    weights = [th.randn(2, a, b, device=device, dtype=dtype) for a, b in itertools.pairwise(dims)]
+    inputs = [th.randn(2, rows, a, device=device, dtype=dtype) for a in dims[:-1]]
+    grads = [th.randn(2, rows, b, device=device, dtype=dtype) for b in dims[1:]]
+
+    def step() -> None:
+        for x, w, g in zip(inputs, weights, grads, strict=True):
+            th.bmm(x, w)  # forward
+            th.bmm(g, w.transpose(1, 2))  # gradient of the input
+            th.bmm(x.transpose(1, 2), g)  # gradient of the weight
+
+    flops = sum(3 * 2 * 2 * rows * a * b for a, b in itertools.pairwise(dims))
+    return rate(step, seconds, sync) * flops / 1e9
 
 
 def encoder_step(model: DORA, data: MultiTaskDataset, device: th.device) -> None:
@@ -211,6 +237,13 @@ def main() -> None:
                     f"{cql_rate:>10.1f} {flops / 1e9:>14.3f} {achieved:>12.1f} {row_peak:>9.1f} "
                     f"{achieved / row_peak:>8.0%} {warm_up if compiled else float('nan'):>9.1f}"
                 )
+    paper = PRESETS["paper"]
+    rows = paper["batch_size"] * (1 + 3 * paper["cql_n_actions"])
+    print(f"\nthe paper-size critic's matmuls alone ({rows} rows, forward and backward products, nothing else):")
+    for precision in precisions:
+        ceiling = critic_matmul_ceiling(device, args.seconds / 2, sync, dtypes[precision], rows, 17 + 2 + 6, 256, 3)
+        row_peak = matmul_peak(device, 1.0, sync, dtypes[precision])
+        print(f"  {precision:<9} {ceiling:>8.1f} GFLOP/s, {ceiling / row_peak:.0%} of the 2048^3 peak {row_peak:.1f}")
     learner_rates(data, device, args.seconds, sync, precisions)
     method_encoder_rates(data, device, args.seconds, sync)
 

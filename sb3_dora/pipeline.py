@@ -24,6 +24,8 @@ replacements (``quickstart``, ``cpu``, ``paper``, ...), and, for each method the
 entries of the config's ``methods:`` registry (``dora``, ``dora-nodebias``, ``escp``, ``focal``, ``corro``,
 ``cql``, ``oracle``, ``dora-edac``, ``dora-combo``, ``promptdt``). Methods and seeds may be added to a run
 folder; its other settings may not change. Where the jobs run is the backend's business (:mod:`sb3_dora.backends`).
+The paper's studies (:mod:`sb3_dora.experiments`) are runs whose methods are variants of the registry's; a
+method's ``data:`` entry makes it train on part of the run's data (:func:`training_data`).
 """
 
 from __future__ import annotations
