@@ -161,6 +161,12 @@ def test_bad_experiments_are_refused_with_the_fix(tiny_config: Path, tiny_experi
     assert main(["experiment", "--out", str(tmp_path)]) == 1  # no name: the usage is named
 
 
+def test_the_command_lists_the_experiments(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["experiment", "--list"]) == 0
+    listed = [line.split()[0] for line in capsys.readouterr().out.splitlines()]
+    assert listed == list(experiments.load_experiments())
+
+
 def test_a_tiny_experiment_sets_the_papers_values_beside_ours(finished_study: Path) -> None:
     out = finished_study
     table = pd.read_csv(out / "tiny-study.csv")
