@@ -188,6 +188,23 @@ def test_a_tiny_experiment_sets_the_papers_values_beside_ours(finished_study: Pa
     assert "figures/tiny-study.png" in markdown and "probe R2 (iid)" in markdown
 
 
+def test_the_other_figures_of_a_study(finished_study: Path, tiny_experiments: Path) -> None:
+    settings = pipeline.read_settings(finished_study)
+    spec = experiments.load_experiments(tiny_experiments)["tiny-study"]
+    trained_as = {"dora": "dora", "dora-beta0": "dora-beta0", "dora-beta1": "dora"}
+    markdown = experiments.experiment_report(
+        finished_study, "latent-study", settings, trained_as, {**spec, "figure": {"kind": "latent"}}
+    ).read_text()
+    # Each variant's latent scatter (the run report's Fig. 3 of the method it was trained as).
+    for variant, method in trained_as.items():
+        assert f"![{variant}: z of IID test windows](figures/fig3_latent_scatter_{method}.png)" in markdown
+    experiments.experiment_report(
+        finished_study, "bars-study", settings, trained_as, {**spec, "figure": {"kind": "bars"}}
+    )
+    assert (finished_study / "figures" / "bars-study.png").read_bytes()[:4] == b"\x89PNG"
+    assert len(pd.read_csv(finished_study / "bars-study.csv")) == 3 * 2
+
+
 def test_a_rerun_of_an_experiment_trains_and_evaluates_nothing(
     finished_study: Path, tiny_config: Path, tiny_experiments: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
