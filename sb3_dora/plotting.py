@@ -205,11 +205,16 @@ def plot_study_curve(
     """
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(5, 3.6))
-    for protocol, rows in table.sort_values("x").groupby("protocol", sort=False):
-        line = ax.errorbar(rows["x"], rows["mean"], yerr=rows["std"], marker="o", capsize=3, label=protocol)
-        paper = rows.dropna(subset=["paper_mean"])
-        if len(paper):
-            ax.scatter(paper["x"], paper["paper_mean"], marker="s", facecolors="none", edgecolors=line[0].get_color())
+    groups = list(table.sort_values("x").groupby("protocol", sort=False))
+    for i, (protocol, rows) in enumerate(groups):
+        # Side by side, so that the protocols' error bars do not hide each other.
+        shift = 0.03 * (i - (len(groups) - 1) / 2)
+        x = rows["x"] * (1 + shift) if xscale == "log" else rows["x"] + shift * np.ptp(table["x"])
+        line = ax.errorbar(x, rows["mean"], yerr=rows["std"], marker="o", capsize=3, label=protocol)
+        paper = rows["paper_mean"].notna().to_numpy()
+        if paper.any():
+            color = line[0].get_color()
+            ax.scatter(x[paper], rows["paper_mean"][paper], marker="s", facecolors="none", edgecolors=color)
     ax.set_xscale(xscale)
     ax.set_xticks(sorted(set(table["x"])), [f"{v:g}" for v in sorted(set(table["x"]))])
     ax.set(xlabel=xlabel, ylabel="normalised return", title=title)
