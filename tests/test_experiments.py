@@ -3,6 +3,7 @@ runs end to end with the paper's values beside ours, a rerun trains nothing, a t
 
 from __future__ import annotations
 
+import importlib.util
 import shutil
 from pathlib import Path
 
@@ -227,6 +228,39 @@ def test_a_rerun_of_an_experiment_trains_and_evaluates_nothing(
     )
     assert report == finished_study / "tiny-study.md"
     assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
+
+
+@pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="Ray is an optional extra")
+def test_on_ray_the_variants_train_on_their_part_of_the_shipped_data(
+    finished_study: Path, tiny_config: Path, tiny_experiments: Path, tmp_path: Path
+) -> None:
+    import ray
+    import torch as th
+
+    # The serial study's folder without the two variants that train on part of the data: Ray trains those.
+    out = tmp_path / "ray"
+    shutil.copytree(finished_study, out, ignore=shutil.ignore_patterns("dora-half", "dora-task0", "*.md"))
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        experiments.run_experiment(
+            "tiny-study",
+            out,
+            preset="tiny",
+            seeds=[0],
+            config=tiny_config,
+            experiments=tiny_experiments,
+            progress_bar=False,
+            backend="ray",
+        )
+    finally:
+        ray.shutdown()
+    for variant in ("dora-half", "dora-task0"):
+        ours = DORA.load(out / "models" / variant / "seed_0.zip").policy.state_dict()
+        serial = DORA.load(finished_study / "models" / variant / "seed_0.zip").policy.state_dict()
+        assert all(th.equal(ours[k], serial[k]) for k in serial), variant
+        episodes = f"eval/{variant}/seed_0_episodes.csv"
+        assert (out / episodes).read_text() == (finished_study / episodes).read_text()
+    assert (out / "tiny-study.csv").read_text() == (finished_study / "tiny-study.csv").read_text()
 
 
 def test_a_task_subset_trains_on_its_tasks_only(finished_study: Path) -> None:
