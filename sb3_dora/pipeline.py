@@ -621,6 +621,7 @@ def seed_diagnostics(model: Any, trace: pd.DataFrame, points: pd.DataFrame | Non
     :param trace: its evaluation trace
     :param points: its debias-study points (:func:`sb3_dora.diagnostics.behaviour_latents`), or None
     :return: probe R2 per stationary protocol, the policy-bias ratio, adaptation latencies per non-stationary one
+        (None where the tasks change more often than the history length, so that no window lies in one task)
     """
     from sb3_dora import diagnostics
 
@@ -632,6 +633,11 @@ def seed_diagnostics(model: Any, trace: pd.DataFrame, points: pd.DataFrame | Non
         result["policy_bias_ratio"] = diagnostics.policy_bias_ratio(points)
     for protocol, rows in trace.groupby("protocol", sort=False):
         if rows["task_changed"].any():
+            if not (diagnostics.steps_in_task(rows) >= model.history_len).any():
+                # Tasks change more often than a window is long (ns10 with H = 16): no window ever lies in one
+                # task, so there are no task means to be nearer to, and no latency.
+                result[f"latency_{protocol}"] = None
+                continue
             latency = diagnostics.adaptation_latency(rows, model.history_len)["latency"]
             result[f"latency_{protocol}"] = {
                 "changes": len(latency),

@@ -5,7 +5,9 @@ from __future__ import annotations
 import json
 import shutil
 from pathlib import Path
+from types import SimpleNamespace
 
+import numpy as np
 import pandas as pd
 import pytest
 
@@ -263,3 +265,24 @@ def test_a_presets_method_overrides_apply_to_the_methods_that_run() -> None:
     assert promptdt["n_timesteps"] == 5000 and promptdt["context_len"] == 10 and "beta" not in promptdt
     walker = pipeline.resolve_settings("DoraWalkerGravity-v0", "quickstart", methods=["dora-combo"])
     assert pipeline.method_settings(walker, "dora-combo")["learner_kwargs"]["rollout_length"] == 1
+
+
+def test_no_latency_where_tasks_change_more_often_than_the_history_length() -> None:
+    steps = np.arange(60)
+    trace = pd.DataFrame(
+        {
+            "protocol": "ns10",
+            "task": 0,
+            "episode": 0,
+            "step": steps,
+            "task_index": steps // 10,
+            "log_scale": (steps // 10) % 2 - 0.5,
+            "task_changed": (steps % 10 == 0) & (steps > 0),
+            "z_0": (steps // 10) % 2 * 1.0,
+            "z_1": 0.0,
+        }
+    )
+    short, long = SimpleNamespace(history_len=4), SimpleNamespace(history_len=16)
+    assert pipeline.seed_diagnostics(short, trace, None)["latency_ns10"]["changes"] == 5
+    assert pipeline.seed_diagnostics(long, trace, None) == {"latency_ns10": None}  # no window lies in one task
+    assert pipeline._diagnostic_cell(None) == "-"
