@@ -103,6 +103,15 @@ def _run_settings(args: argparse.Namespace) -> tuple[Path, dict]:
     return pipeline.prepare_run(out, settings), settings
 
 
+def _checkpoint(args: argparse.Namespace) -> dict[str, float]:
+    """:return: the checkpoint frequency the command line sets (``every_steps``, ``every_minutes``), if any."""
+    given = (
+        ("every_steps", getattr(args, "checkpoint_every_steps", None)),
+        ("every_minutes", getattr(args, "checkpoint_every_minutes", None)),
+    )
+    return {key: value for key, value in given if value is not None}
+
+
 def _cmd_run(args: argparse.Namespace) -> int:
     from sb3_dora import pipeline
 
@@ -114,14 +123,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     if args.command == "run":
         pipeline.collect_stage(out, settings, n_jobs=args.n_jobs, progress_bar=progress, backend=backend)
     runs = [(method, seed) for method in settings["methods"] for seed in settings["seeds"]]
-    checkpoint = {
-        key: value
-        for key, value in (
-            ("every_steps", getattr(args, "checkpoint_every_steps", None)),
-            ("every_minutes", getattr(args, "checkpoint_every_minutes", None)),
-        )
-        if value is not None
-    }
+    checkpoint = _checkpoint(args)
     stages = {"run": ("train", "evaluate"), "train": ("train",), "evaluate": ("evaluate",)}.get(args.command, ())
     if stages:
         pipeline.run_stages(out, settings, stages, backend, progress_bar=progress, checkpoint=checkpoint)
@@ -147,14 +149,6 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
         return 0
     if args.name is None or args.out is None:
         raise ValueError("name an experiment and a folder: sb3-dora experiment NAME --out DIR (--list shows them)")
-    checkpoint = {
-        key: value
-        for key, value in (
-            ("every_steps", args.checkpoint_every_steps),
-            ("every_minutes", args.checkpoint_every_minutes),
-        )
-        if value is not None
-    }
     report = experiments.run_experiment(
         args.name,
         args.out,
@@ -169,7 +163,7 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
         threads=args.threads,
         ray_address=args.ray_address,
         precision=args.precision,
-        checkpoint=checkpoint,
+        checkpoint=_checkpoint(args),
     )
     print(report.read_text().split("The run's full report")[0].rstrip())
     print(f"\n{args.name}: {report.resolve()}\ntable: {report.with_suffix('.csv').resolve()}")

@@ -68,6 +68,12 @@ def steps_in_task(trace: pd.DataFrame) -> np.ndarray:
     return counts
 
 
+def settled(trace: pd.DataFrame, history_len: int) -> np.ndarray:
+    """:return: for each row of a trace, whether its window lies entirely inside the current task (at least
+    ``history_len`` transitions of it: :func:`steps_in_task`)."""
+    return steps_in_task(trace) >= history_len
+
+
 def task_mean_latents(trace: pd.DataFrame, history_len: int) -> pd.DataFrame:
     """The mean ``z`` of each task over the steps whose window lies entirely inside that task.
 
@@ -75,10 +81,10 @@ def task_mean_latents(trace: pd.DataFrame, history_len: int) -> pd.DataFrame:
     :param history_len: ``H``: only rows with at least ``H`` transitions of the current task count
     :return: one row per task index, the mean of each ``z_*`` column
     """
-    settled = trace[steps_in_task(trace) >= history_len]
-    if settled.empty:
+    rows = trace[settled(trace, history_len)]
+    if rows.empty:
         raise ValueError(f"No step has {history_len} transitions of one task: the episodes are too short.")
-    return settled.groupby("task_index")[latent_columns(trace)].mean()
+    return rows.groupby("task_index")[latent_columns(trace)].mean()
 
 
 def adaptation_latency(trace: pd.DataFrame, history_len: int) -> pd.DataFrame:

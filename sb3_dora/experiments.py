@@ -38,7 +38,7 @@ EXPERIMENT_KEYS = {"title", "source", "claim", "protocols", "variants", "require
 #: Keys of a variant.
 VARIANT_KEYS = {"method", "settings", "data"}
 #: Keys of a variant's ``data:`` (``n_tasks`` becomes ``tasks`` when the experiment is resolved).
-VARIANT_DATA_KEYS = {"fraction", "mode", "seed", "n_tasks", "tasks"}
+VARIANT_DATA_KEYS = {*pipeline.DATA_KEYS, "n_tasks"}
 #: The figures an experiment may draw.
 FIGURE_KINDS = ("curve", "bars", "latent")
 
@@ -100,15 +100,12 @@ def _data_spec(name: str, data: dict[str, Any], collected: list[int], train_task
     return spec
 
 
-def _identity(settings: dict[str, Any], method: str) -> str:
-    """What a method's training and evaluation depend on: two methods with the same identity give the same files."""
-    entries = settings["methods"][method]
+def _identity(settings: dict[str, Any], method: str, entries: dict[str, Any]) -> str:
+    """What a method's training and evaluation depend on, given its entries: two methods with the same identity
+    give the same files."""
+    run = {**settings, "methods": {method: entries}}
     return json.dumps(
-        [
-            entries.get("algorithm", "dora"),
-            pipeline.method_settings(settings, method),
-            pipeline.method_data(settings, method),
-        ],
+        [entries.get("algorithm", "dora"), pipeline.method_settings(run, method), pipeline.method_data(run, method)],
         sort_keys=True,
     )
 
@@ -192,23 +189,20 @@ def resolve_experiment(
         )
 
     bases = settings["methods"]
+    entries_of = dict(bases)
+    seen: dict[str, str] = {}  # identity -> the first method or variant that has it (a method before variants)
+    for method, entries in bases.items():
+        seen.setdefault(_identity(settings, method, entries), method)
     trained: dict[str, dict[str, Any]] = {}
     trained_as: dict[str, str] = {}
-    seen: dict[str, str] = {}
     for variant, definition in definitions.items():
-        method = definition["method"]
-        entries = pipeline.merge(bases[method], definition.get("settings") or {})
+        entries = pipeline.merge(bases[definition["method"]], definition.get("settings") or {})
         data = _data_spec(variant, definition.get("data") or {}, collected, N_TASKS)
         if data is not None:
             entries["data"] = data
-        probe = {**settings, "methods": {variant: entries, method: bases[method]}}
-        if _identity(probe, variant) == _identity(probe, method):
-            variant_name, entries = method, bases[method]  # the method itself: trained once, under its own name
-        else:
-            variant_name = variant
-        identity = _identity({**settings, "methods": {variant_name: entries}}, variant_name)
-        trained_as[variant] = seen.setdefault(identity, variant_name)
-        trained.setdefault(trained_as[variant], entries)
+        trained_as[variant] = seen.setdefault(_identity(settings, variant, entries), variant)
+        entries_of.setdefault(variant, entries)
+        trained[trained_as[variant]] = entries_of[trained_as[variant]]
     settings["methods"] = trained
     return settings, trained_as, spec
 

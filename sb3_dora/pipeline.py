@@ -633,7 +633,7 @@ def seed_diagnostics(model: Any, trace: pd.DataFrame, points: pd.DataFrame | Non
         result["policy_bias_ratio"] = diagnostics.policy_bias_ratio(points)
     for protocol, rows in trace.groupby("protocol", sort=False):
         if rows["task_changed"].any():
-            if not (diagnostics.steps_in_task(rows) >= model.history_len).any():
+            if not diagnostics.settled(rows, model.history_len).any():
                 # Tasks change more often than a window is long (ns10 with H = 16): no window ever lies in one
                 # task, so there are no task means to be nearer to, and no latency.
                 result[f"latency_{protocol}"] = None
