@@ -13,7 +13,7 @@ from conftest import TINY_DORA
 from sb3_dora import DORA
 from sb3_dora.dora.policies import EnsembleCritic
 from sb3_dora.learners import CQL, Batch, make_learner
-from sb3_dora.learners.cql import cql_penalty
+from sb3_dora.learners.cql import cql_penalty, sampled_actions
 from sb3_dora.learners.dynamics import GaussianEnsemble
 from sb3_dora.learners.edac import diversity_penalty
 
@@ -80,6 +80,25 @@ def test_cql_penalty_over_all_actions_and_the_authors_variant() -> None:
     # The authors': over the 3 kinds for each sample index (log(1 + e + 1) for both), then the mean.
     authors, _ = cql_penalty(_Model(authors=True), q_all, zeros, n_act=2)
     assert float(authors[0]) == pytest.approx(math.log(2 + math.e), rel=1e-6)
+
+
+def test_the_penalty_samples_share_one_actor_pass_and_draw_independently(random_collected: Path) -> None:
+    # s and s' the same state: one pass gives both their Gaussians, and the 2n + 1 draws at it still differ.
+    model = DORA(dataset=random_collected, **{**TINY_DORA, "encoder_steps": 0})
+    features, act_dim, n = th.randn(4, model.policy.obs_dim + model.latent_dim), model.policy.act_dim, 3
+    batch = Batch(features, features, features, features, th.zeros(4, act_dim), th.zeros(4), th.ones(4))
+    actions, log_density, next_actions = sampled_actions(model, batch, n)
+    assert actions.shape == (3 * n, 4, act_dim) and log_density.shape == (3 * n, 4)
+    assert next_actions.shape == (4, act_dim)
+    assert th.equal(log_density[:n], th.full((n, 4), act_dim * math.log(0.5)))  # uniform on [-1, 1]^|A|
+    policy_draws = th.cat([actions[n:], next_actions.unsqueeze(0)])  # 2n + 1 draws of pi at the same state
+    assert len({tuple(draw.flatten().tolist()) for draw in policy_draws}) == 2 * n + 1
+    # Each draw's log-density is the actor's own log-probability of it.
+    mean, std = model.policy.actor.distribution(features)
+    pre_tanh = th.atanh(actions[n:].clamp(-1 + 1e-6, 1 - 1e-6))
+    gaussian = th.distributions.Normal(mean, std).log_prob(pre_tanh).sum(-1)
+    log_det = th.log(1 - actions[n:].square() + 1e-6).sum(-1)
+    th.testing.assert_close(log_density[n:], gaussian - log_det, atol=5e-3, rtol=1e-3)
 
 
 # ---------------------------------------------------------------------------------------- training, errors

@@ -1,12 +1,14 @@
-"""The policy's networks: the squashed Gaussian's log-probabilities and the fused twin critics."""
+"""The policy's networks: the squashed Gaussian's log-probabilities and the fused twin critics (and their fused
+ReLU passes)."""
 
 from __future__ import annotations
 
+import pytest
 import torch as th
 from torch.distributions import Normal, TransformedDistribution
 from torch.distributions.transforms import TanhTransform
 
-from sb3_dora.dora.policies import EnsembleCritic, SquashedGaussianActor
+from sb3_dora.dora.policies import EnsembleCritic, SquashedGaussianActor, _relu_
 
 
 def test_squashed_gaussian_log_prob_matches_torch() -> None:
@@ -37,3 +39,48 @@ def test_fused_critics_are_independent_networks() -> None:
                 h = th.relu(h)
         th.testing.assert_close(q[k], h.squeeze(-1))
     assert not th.allclose(q[0], q[1])
+
+
+def _critic_pass(critic: EnsembleCritic, x: th.Tensor, bfloat16: bool) -> list[th.Tensor]:
+    """Q-values and every gradient of a weighted sum of them."""
+    for p in [*critic.parameters(), x]:
+        p.grad = None
+    with th.autocast("cpu", dtype=th.bfloat16, enabled=bfloat16):
+        q = critic(x)
+    (q * th.arange(q.shape[-1], dtype=th.float32)).sum().backward()
+    return [q.detach()] + [t.grad for t in [*critic.parameters(), x] if t.grad is not None]
+
+
+@pytest.mark.parametrize("bfloat16", [False, True])
+@pytest.mark.parametrize("grads", ["weights", "input", "both"])
+def test_the_fused_relu_network_gives_the_layers_values_bit_for_bit(bfloat16: bool, grads: str) -> None:
+    # The critic step (weights), the actor step (input, critics frozen), and both at once.
+    th.manual_seed(0)
+    critic = EnsembleCritic(7, [32, 32, 32], n_critics=3)
+    x = th.randn(50, 7, requires_grad=grads != "weights")
+    critic.requires_grad_(grads != "input")
+    fused = _critic_pass(critic, x, bfloat16)
+    critic.fused_relu = False  # the plain nn.Sequential of EnsembleLinear and nn.ReLU, through autograd
+    plain = _critic_pass(critic, x, bfloat16)
+    assert len(fused) == len(plain) == 1 + {"weights": 8, "input": 1, "both": 9}[grads]
+    for ours, reference in zip(fused, plain, strict=True):
+        assert ours.dtype == th.float32 and th.equal(ours, reference)
+
+
+def test_the_integer_relu_is_relu() -> None:
+    values = [-3.5, -1e-30, -0.0, 0.0, 1e-30, 2.25, float("inf"), float("-inf")]
+    for dtype in (th.float32, th.bfloat16):
+        x = th.tensor(values, dtype=dtype)
+        assert th.equal(_relu_(x.clone()), th.relu(x))
+        assert _relu_(x.clone()).data_ptr() != x.data_ptr()  # clone: in place on the copy, not on x
+
+
+def test_the_fused_network_refuses_a_second_order_gradient() -> None:
+    # EDAC's penalty needs one; it goes through the plain layers (critic.net), which give it.
+    critic = EnsembleCritic(4, [8], n_critics=2)
+    x = th.randn(5, 4, requires_grad=True)
+    with pytest.raises(RuntimeError, match=r"first-order gradients only.*critic\.net"):
+        th.autograd.grad(critic(x).sum(), x, create_graph=True)
+    (grad,) = th.autograd.grad(critic.net(x.expand(2, -1, -1)).sum(), x, create_graph=True)
+    grad.square().sum().backward()
+    assert critic.net[0].weight.grad is not None

@@ -282,11 +282,11 @@ class DORA(OfflineAlgorithm):
             self.policy.context_encoder.requires_grad_(False)
         encoder_parameters = list(self.policy.context_encoder.parameters())
         # An encoder without parameters (no context) has nothing to optimise.
-        self.encoder_optimizer = th.optim.Adam(encoder_parameters, lr=self.encoder_lr) if encoder_parameters else None
-        self.actor_optimizer = th.optim.Adam(self.policy.actor.parameters(), lr=self.actor_lr)
-        self.critic_optimizer = th.optim.Adam(self.policy.critic.parameters(), lr=self.critic_lr)
+        self.encoder_optimizer = self._adam(encoder_parameters, self.encoder_lr) if encoder_parameters else None
+        self.actor_optimizer = self._adam(self.policy.actor.parameters(), self.actor_lr)
+        self.critic_optimizer = self._adam(self.policy.critic.parameters(), self.critic_lr)
         self.log_ent_coef = th.zeros(1, device=self.device, requires_grad=True)
-        self.ent_coef_optimizer = th.optim.Adam([self.log_ent_coef], lr=self.ent_coef_lr)
+        self.ent_coef_optimizer = self._adam([self.log_ent_coef], self.ent_coef_lr)
         act_dim = int(np.prod(self.action_space.shape))
         self._target_entropy = -float(act_dim) if self.target_entropy == "auto" else float(self.target_entropy)
 
@@ -484,6 +484,12 @@ class DORA(OfflineAlgorithm):
                 / counts
             )
         return labels
+
+    def _adam(self, parameters: Iterable[th.Tensor], lr: float) -> th.optim.Adam:
+        """Adam with its fused kernel where the device has one (CPU, CUDA): one pass over each parameter instead
+        of a dozen (2.5x faster on the paper-size critics, benchmarks/RESULTS.md); the same update up to
+        rounding."""
+        return th.optim.Adam(parameters, lr=lr, fused=self.device.type in ("cpu", "cuda"))
 
     def _critics(self) -> tuple[Any, Any]:
         """The critic and its target as the CQL step calls them: compiled with ``torch_compile`` (once)."""

@@ -62,8 +62,78 @@ class EnsembleLinear(nn.Module):
         return th.baddbmm(self.bias, x, self.weight)
 
 
+#: Integer views of the floating dtypes whose sign bit is the integer's: ``relu`` and its backward as integer
+#: kernels (see :func:`_relu_` and :class:`_EnsembleReLUNetwork`).
+_SIGNED_VIEWS = {th.bfloat16: th.int16, th.float16: th.int16, th.float32: th.int32, th.float64: th.int64}
+
+
+def _relu_(x: th.Tensor) -> th.Tensor:
+    """``relu`` in place, as an integer clamp of the same bits: a float is negative exactly where its bits, read as
+    a signed integer, are, and ``+0.0`` is the integer 0. In bfloat16 on a CPU this runs about 6x faster than
+    ``relu_``, which converts every element to float32 and back (benchmarks/RESULTS.md). The one difference from
+    ``relu``: a NaN with its sign bit set becomes 0."""
+    x.view(_SIGNED_VIEWS[x.dtype]).clamp_min_(0)
+    return x
+
+
+class _EnsembleReLUNetwork(th.autograd.Function):
+    """The fused critics' forward and backward passes, layer by layer as autograd would run them on ``baddbmm``
+    and ``relu`` (the same kernels, so the same values bit for bit), with two changes that matter in bfloat16 on a
+    CPU, where the elementwise passes over the ``(n, 7936, 256)`` activations cost as much as the matmuls:
+
+    - ``relu`` runs in place on the matmul's output, as an integer clamp (:func:`_relu_`);
+    - its backward, ``threshold_backward``, runs on the integer views of the gradient and the saved output: the
+      same bits, in half the time of the bfloat16 kernel.
+
+    Inputs are the network's input ``(n, B, in)`` then each layer's weight ``(n, in, out)`` and bias
+    ``(n, 1, out)``, already in the compute dtype; the gradients go back in that dtype (autocast's casts return
+    them in float32 to the master weights). First-order only: EDAC's second-order penalty uses the plain layers.
+    """
+
+    @staticmethod
+    def forward(ctx: Any, x: th.Tensor, *params: th.Tensor) -> th.Tensor:
+        weights, biases = params[0::2], params[1::2]
+        inputs = [x]
+        for i, (weight, bias) in enumerate(zip(weights, biases, strict=True)):
+            out = th.baddbmm(bias, inputs[-1], weight)
+            if i < len(weights) - 1:
+                inputs.append(_relu_(out))
+        ctx.save_for_backward(*inputs, *weights)
+        return out
+
+    @staticmethod
+    def backward(ctx: Any, grad: th.Tensor) -> tuple[th.Tensor | None, ...]:
+        if th.is_grad_enabled():  # create_graph=True: these kernels are not differentiable again
+            raise RuntimeError(
+                "EnsembleCritic's fused pass gives first-order gradients only; for a gradient of its gradient "
+                "call the plain layers, critic.net(x.expand(n_critics, -1, -1)), as EDAC's penalty does."
+            )
+        saved = ctx.saved_tensors
+        n_layers = len(saved) // 2
+        inputs, weights = saved[:n_layers], saved[n_layers:]
+        needs = ctx.needs_input_grad
+        grads: list[th.Tensor | None] = [None] * (1 + 2 * n_layers)
+        for i in reversed(range(n_layers)):
+            if i < n_layers - 1:  # through the relu that made the next layer's input
+                signed = _SIGNED_VIEWS[grad.dtype]
+                grad = th.ops.aten.threshold_backward(grad.view(signed), inputs[i + 1].view(signed), 0).view(grad.dtype)
+            if needs[1 + 2 * i]:
+                grads[1 + 2 * i] = th.bmm(inputs[i].transpose(1, 2), grad)
+            if needs[2 + 2 * i]:
+                grads[2 + 2 * i] = grad.sum(1, keepdim=True)
+            if i > 0 or needs[0]:
+                grad = th.bmm(grad, weights[i].transpose(1, 2))
+        grads[0] = grad if needs[0] else None
+        return tuple(grads)
+
+
 class EnsembleCritic(nn.Module):
     """Twin (or more) Q-networks fused into one batched network, so both critics cost one matmul per layer.
+
+    With ReLU activations, the forward and backward passes run as one autograd function
+    (:class:`_EnsembleReLUNetwork`) that gives the same values as the layers of :attr:`net` and half the time of
+    their elementwise passes in bfloat16; ``net`` itself stays the network's definition (and its state dict's),
+    and EDAC's second-order penalty calls it directly.
 
     :param in_dim: size of ``[s, z, a]``
     :param net_arch: hidden layer sizes
@@ -74,13 +144,25 @@ class EnsembleCritic(nn.Module):
     def __init__(self, in_dim: int, net_arch: list[int], n_critics: int = 2, activation_fn: type[nn.Module] = nn.ReLU):
         super().__init__()
         self.n_critics = n_critics
+        self.fused_relu = activation_fn is nn.ReLU
         layers = _hidden_layers([in_dim, *net_arch], partial(EnsembleLinear, n_critics), activation_fn)
         self.net = nn.Sequential(*layers, EnsembleLinear(n_critics, [in_dim, *net_arch][-1], 1))
 
     def forward(self, x: th.Tensor) -> th.Tensor:
         """:param x: ``[s, z, a]`` of shape ``(B, in_dim)``. :return: Q-values of shape ``(n_critics, B)``."""
+        x = x.unsqueeze(0).expand(self.n_critics, -1, -1)
+        if not self.fused_relu:
+            q = self.net(x)
+        else:
+            device = x.device.type
+            dtype = th.get_autocast_dtype(device) if th.is_autocast_enabled(device) else x.dtype
+            params = [
+                p.to(dtype) for layer in self.net if isinstance(layer, EnsembleLinear) for p in layer.parameters()
+            ]
+            with th.autocast(device, enabled=False):  # cast above, as autocast casts a baddbmm's arguments
+                q = _EnsembleReLUNetwork.apply(x.to(dtype), *params)
         # float32 out whatever the precision of the matmuls (autocast): the losses are computed in float32
-        return self.net(x.unsqueeze(0).expand(self.n_critics, -1, -1)).squeeze(-1).float()
+        return q.squeeze(-1).float()
 
 
 class SquashedGaussianActor(nn.Module):
@@ -129,7 +211,15 @@ class SquashedGaussianActor(nn.Module):
         :param n: number of samples per state, or None for one
         :return: actions ``(B, act_dim)`` or ``(n, B, act_dim)``, and log-probabilities ``(B,)`` or ``(n, B)``
         """
-        mean, std = self.distribution(features)
+        return self.sample_from(*self.distribution(features), n)
+
+    @staticmethod
+    def sample_from(mean: th.Tensor, std: th.Tensor, n: int | None = None) -> tuple[th.Tensor, th.Tensor]:
+        """:meth:`sample` from the pre-tanh Gaussian of :meth:`distribution`: what lets one forward pass over
+        several batches (CQL's no-grad passes at ``s`` and ``s'``) draw each its own samples.
+
+        :return: actions ``(B, act_dim)`` or ``(n, B, act_dim)``, and log-probabilities ``(B,)`` or ``(n, B)``
+        """
         shape = mean.shape if n is None else (n, *mean.shape)
         noise = th.randn(shape, device=mean.device, dtype=mean.dtype)
         pre_tanh = mean + std * noise

@@ -30,7 +30,7 @@ import numpy as np
 import torch as th
 
 from sb3_dora.learners.base import Batch, OfflineLearner, actor_and_entropy_step, critic_step
-from sb3_dora.learners.cql import data_and_sampled_q, deterministic_target, soft_maximum
+from sb3_dora.learners.cql import data_and_sampled_q, deterministic_target, sampled_actions, soft_maximum
 from sb3_dora.learners.dynamics import GaussianEnsemble
 from sb3_dora.learners.termination import termination_fn
 
@@ -202,8 +202,9 @@ class COMBO(OfflineLearner):
         mixed = Batch.concat(real, self._model_batch(model, len(batch) - n_real)) if n_real < len(batch) else real
         logs = actor_and_entropy_step(model, mixed, critic)
 
-        target_q = deterministic_target(model, critic_target, mixed)  # on the mixed batch, as CQL's
-        q_all, sampled_log_density = data_and_sampled_q(model, critic, mixed, n_act)
+        sampled, sampled_log_density, next_actions = sampled_actions(model, mixed, n_act)
+        target_q = deterministic_target(model, critic_target, mixed, next_actions)  # on the mixed batch, as CQL's
+        q_all = data_and_sampled_q(model, critic, mixed, sampled, sampled_log_density)
         q_data = q_all[:, 0]
         td_loss = (q_data - target_q).square().mean(dim=-1).sum()
         # Conservative term: soft maximum at the mixed states, minus Q of the real transitions only.

@@ -8,7 +8,10 @@ Where it differs from OfflineRL-Kit:
 - the twin critics are one fused network (a batched matmul per layer) and the ``cql_n_actions`` policy samples
   share one actor forward pass per state: the same maths, fewer passes;
 - the critics' parameters are frozen during the actor's backward pass (OfflineRL-Kit computes and discards
-  those gradients).
+  those gradients);
+- the updated actor's no-grad passes (the penalty's samples at ``s`` and ``s'``, the backup's ``a'``) are one
+  forward pass over ``s`` and ``s'`` together, each sample drawn independently as in OfflineRL-Kit's three
+  calls.
 
 The hyperparameters are DORA's own arguments (``cql_weight``, ``cql_temperature``, ``cql_n_actions``, ``gamma``,
 ``tau``), as before the learners were separate; COMBO's conservative term reuses :func:`cql_penalty`.
@@ -55,46 +58,54 @@ def cql_penalty(
     return (soft_maximum(model, q_all[:, 1:], sampled_log_density, n_act) - q_data).mean(dim=-1), q_data
 
 
-def sampled_actions(model: DORA, batch: Batch, n_act: int) -> tuple[th.Tensor, th.Tensor]:
+def sampled_actions(model: DORA, batch: Batch, n_act: int) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
     """The actions of the CQL penalty, each with its log-density for importance weighting: uniform on
-    ``[-1, 1]^|A|``, and ``n_act`` samples of the (updated) policy at ``s`` and at ``s'``.
+    ``[-1, 1]^|A|``, and ``n_act`` samples of the (updated) policy at ``s`` and at ``s'``; and one more sample at
+    ``s'``, the backup's ``a'`` (:func:`deterministic_target`).
 
-    :return: actions ``(3n, B, |A|)`` and log-densities ``(3n, B)`` (no gradient)
+    The actor runs once over ``s`` and ``s'`` together; each draws its own independent samples from its Gaussian.
+
+    :return: actions ``(3n, B, |A|)``, their log-densities ``(3n, B)`` and ``a'`` ``(B, |A|)`` (no gradient)
     """
     policy, n, act_dim = model.policy, len(batch), batch.actions.shape[-1]
     with th.no_grad(), model._autocast():
         random_actions = th.rand(n_act, n, act_dim, device=model.device) * 2 - 1
         random_log_density = th.full((n_act, n), act_dim * math.log(0.5), device=model.device)
-        current_actions, current_log_prob = policy.actor.sample(batch.actor_in, n_act)
-        next_state_actions, next_state_log_prob = policy.actor.sample(batch.next_actor_in, n_act)
+        mean, std = policy.actor.distribution(th.cat([batch.actor_in, batch.next_actor_in]))
+        current_actions, current_log_prob = policy.actor.sample_from(mean[:n], std[:n], n_act)
+        next_state_actions, next_state_log_prob = policy.actor.sample_from(mean[n:], std[n:], n_act + 1)
     return (
-        th.cat([random_actions, current_actions, next_state_actions]),
-        th.cat([random_log_density, current_log_prob, next_state_log_prob]),
+        th.cat([random_actions, current_actions, next_state_actions[1:]]),
+        th.cat([random_log_density, current_log_prob, next_state_log_prob[1:]]),
+        next_state_actions[0],
     )
 
 
-def deterministic_target(model: DORA, critic_target: Any, batch: Batch) -> th.Tensor:
-    """The deterministic backup ``y = r + gamma (1 - d) min_k Q'_k(s', z', a')``, ``a' ~ pi(.|s', z')``, no entropy
-    term (no gradient)."""
+def deterministic_target(model: DORA, critic_target: Any, batch: Batch, next_actions: th.Tensor) -> th.Tensor:
+    """The deterministic backup ``y = r + gamma (1 - d) min_k Q'_k(s', z', a')``, no entropy term (no gradient).
+
+    :param next_actions: ``a' ~ pi(.|s', z')`` (:func:`sampled_actions`)
+    """
     with th.no_grad(), model._autocast():
-        next_actions = model.policy.actor.sample(batch.next_actor_in)[0]
         next_q = critic_target(th.cat([batch.next_critic_in, next_actions], dim=-1)).min(dim=0).values
         return batch.rewards + model.gamma * batch.not_done * next_q
 
 
-def data_and_sampled_q(model: DORA, critic: Any, batch: Batch, n_act: int) -> tuple[th.Tensor, th.Tensor]:
+def data_and_sampled_q(
+    model: DORA, critic: Any, batch: Batch, sampled: th.Tensor, sampled_log_density: th.Tensor
+) -> th.Tensor:
     """Q of the data action and of the ``3n`` sampled actions (:func:`sampled_actions`), all at ``(s, z)``, in one
     fused pass of the critics.
 
-    :return: ``q_all`` ``(n_critics, 1 + 3n, B)`` (the data action first) and the sampled actions' log-densities
-        ``(3n, B)``
+    :param sampled: the sampled actions ``(3n, B, |A|)``
+    :param sampled_log_density: their log-densities ``(3n, B)``
+    :return: ``q_all`` ``(n_critics, 1 + 3n, B)`` (the data action first)
     """
-    sampled, sampled_log_density = sampled_actions(model, batch, n_act)
     all_actions = th.cat([batch.actions.unsqueeze(0), sampled])  # (1 + 3n, B, |A|)
     ctx = batch.critic_in.unsqueeze(0).expand(all_actions.shape[0], -1, -1)
     with model._autocast():
         q_all = critic(th.cat([ctx, all_actions], dim=-1).reshape(-1, ctx.shape[-1] + all_actions.shape[-1]))
-    return q_all.view(model.policy.n_critics, 1 + 3 * n_act, len(batch)), sampled_log_density
+    return q_all.view(model.policy.n_critics, all_actions.shape[0], len(batch))
 
 
 class CQL(OfflineLearner):
@@ -106,8 +117,9 @@ class CQL(OfflineLearner):
         n_act = model.cql_n_actions
         critic, critic_target = model._critics()
         logs = actor_and_entropy_step(model, batch, critic)
-        target_q = deterministic_target(model, critic_target, batch)
-        q_all, sampled_log_density = data_and_sampled_q(model, critic, batch, n_act)
+        sampled, sampled_log_density, next_actions = sampled_actions(model, batch, n_act)
+        target_q = deterministic_target(model, critic_target, batch, next_actions)
+        q_all = data_and_sampled_q(model, critic, batch, sampled, sampled_log_density)
         penalty, q_data = cql_penalty(model, q_all, sampled_log_density, n_act)
         td_loss = (q_data - target_q).square().mean(dim=-1).sum()
         critic_loss = td_loss + model.cql_weight * penalty.sum()
