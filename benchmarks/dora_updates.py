@@ -7,11 +7,13 @@ same run. A second table gives the encoder updates per second of every method of
 registry that has an encoder (batch 256, H = 8; CORRO's CVAE fitted for one epoch first, not timed).
 
     python benchmarks/dora_updates.py [--device cpu] [--seconds 10] [--precisions float32,bfloat16] [--compile]
-        [--threads N]
+        [--threads N] [--repeats 3]
 
 The fused critic's matmuls alone, at the CQL step's own shapes, give the ceiling of its largest part. Each
 precision's rates are set against that precision's matmul peak, measured in the same run, right after the
-row's updates (the machine's speed drifts during a run). ``--compile``
+row's updates; and since the machine's speed drifts during a run, the main table's rows take turns for
+``--repeats`` rounds and each figure is the median of its rounds (the bfloat16 / float32 ratios the median of
+the rounds' ratios). ``--compile``
 adds a row per preset and precision with ``DORA(torch_compile=True)`` (the critics compiled), and the seconds
 its first three steps took (the compilation).
 """
@@ -20,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import itertools
+import statistics
 import time
 import warnings
 
@@ -173,6 +176,49 @@ def learner_rates(data: MultiTaskDataset, device: th.device, seconds: float, syn
         print(f"{'promptdt':<8} {precision:<9} {'-':>7} {updates:>7.1f}")
 
 
+class Row:
+    """One row of the main table: a model's encoder and CQL updates, timed again at each :meth:`measure`."""
+
+    def __init__(self, data: MultiTaskDataset, device: th.device, sync, precision: str, compiled: bool, preset: dict):
+        self.precision, self.compiled, self.sync, self.data, self.device = precision, compiled, sync, data, device
+        kwargs = dict(dataset=data, encoder_steps=0, device=device, seed=0, precision=precision, **preset)
+        # Two copies: the encoder's updates on one whose encoder trains, the CQL stage's on one whose encoder is
+        # frozen (as after DORA's first stage).
+        self.encoder_model = DORA(**kwargs)
+        self.encoder_model.policy.context_encoder.setup_tasks(data.n_tasks)
+        self.model = DORA(torch_compile=compiled, **kwargs)
+        self.model.train_encoder(0)
+        self.labels = self.model._label_transitions()
+        start = time.perf_counter()
+        for _ in range(3):  # a compiled model compiles here (the critic's shapes and grad modes)
+            self.model._offline_step(self.labels)
+        sync()
+        self.warm_up = time.perf_counter() - start
+        counter = FlopCounterMode(display=False)
+        with counter:
+            self.model._offline_step(self.labels)
+        self.flops = counter.get_total_flops()
+        self.encoder: list[float] = []
+        self.cql: list[float] = []
+        self.peak: list[float] = []
+
+    def encoder_step(self) -> None:
+        with self.encoder_model._autocast():
+            encoder_step(self.encoder_model, self.data, self.device)
+
+    def measure(self, seconds: float, dtype: th.dtype) -> None:
+        self.encoder.append(rate(self.encoder_step, seconds, self.sync))
+        self.cql.append(rate(lambda: self.model._offline_step(self.labels), seconds, self.sync))
+        self.peak.append(matmul_peak(self.device, 1.0, self.sync, dtype))
+
+    def median(self, name: str) -> float:
+        if name == "achieved":
+            return statistics.median(self.flops * r / 1e9 for r in self.cql)
+        if name == "fraction":
+            return statistics.median(self.flops * r / 1e9 / p for r, p in zip(self.cql, self.peak, strict=True))
+        return statistics.median(getattr(self, name))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--device", default="cpu")
@@ -180,6 +226,7 @@ def main() -> None:
     parser.add_argument("--precisions", default="float32,bfloat16", help="comma-separated: float32, bfloat16")
     parser.add_argument("--compile", action="store_true", help="also time DORA(torch_compile=True)")
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
+    parser.add_argument("--repeats", type=int, default=3, help="interleaved repeats of each main-table row")
     args = parser.parse_args()
     # The FLOP counter's global module hooks make torch.compile warn that they fire twice; they count once.
     warnings.filterwarnings("ignore", message=r"Using `torch.compile\(module\)` when there are global hooks")
@@ -195,48 +242,42 @@ def main() -> None:
     for precision, peak in peaks.items():
         print(f"{precision} matmul 2048^3: {peak:.1f} GFLOP/s")
     print(
+        f"\neach rate the median of {args.repeats} interleaved repeats of {args.seconds:g} s, each against its "
+        "precision's matmul peak measured right after it"
+    )
+    print(
         f"{'preset':<7} {'precision':<9} {'compile':>7} {'encoder upd/s':>13} {'CQL upd/s':>10} {'CQL GFLOP/upd':>14}"
         f" {'CQL GFLOP/s':>12} {'row peak':>9} {'of peak':>8} {'compile s':>9}"
     )
     for name, preset in PRESETS.items():
-        for precision in precisions:
-            for compiled in (False, True) if args.compile else (False,):
-                model = DORA(
-                    dataset=data,
-                    encoder_steps=0,
-                    device=device,
-                    seed=0,
-                    precision=precision,
-                    torch_compile=compiled,
-                    **preset,
+        rows = [
+            Row(data, device, sync, precision, compiled, preset)
+            for precision in precisions
+            for compiled in ((False, True) if args.compile else (False,))
+        ]
+        # The machine's speed drifts over a run: the rows take turns, so that a slow spell is shared.
+        for _ in range(args.repeats):
+            for row in rows:
+                row.measure(args.seconds, dtypes[row.precision])
+        for row in rows:
+            print(
+                f"{name:<7} {row.precision:<9} {'yes' if row.compiled else 'no':>7} {row.median('encoder'):>13.0f} "
+                f"{row.median('cql'):>10.1f} {row.flops / 1e9:>14.3f} {row.median('achieved'):>12.1f} "
+                f"{row.median('peak'):>9.1f} {row.median('fraction'):>8.0%} "
+                f"{row.warm_up if row.compiled else float('nan'):>9.1f}"
+            )
+        base = {row.precision: row for row in rows if not row.compiled}
+        if {"float32", "bfloat16"} <= base.keys():
+            ratios = {
+                part: statistics.median(
+                    b / f for b, f in zip(getattr(base["bfloat16"], part), getattr(base["float32"], part), strict=True)
                 )
-                model.policy.context_encoder.setup_tasks(data.n_tasks)
-
-                def step(model=model) -> None:
-                    with model._autocast():
-                        encoder_step(model, data, device)
-
-                encoder_rate = rate(step, args.seconds, sync)
-                model.train_encoder(0)
-                labels = model._label_transitions()
-                start = time.perf_counter()
-                for _ in range(3):  # a compiled model compiles here (the critic's shapes and grad modes)
-                    model._offline_step(labels)
-                sync()
-                warm_up = time.perf_counter() - start
-                counter = FlopCounterMode(display=False)
-                with counter:
-                    model._offline_step(labels)
-                flops = counter.get_total_flops()
-                cql_rate = rate(lambda model=model, labels=labels: model._offline_step(labels), args.seconds, sync)
-                # The machine's speed drifts over a run: each row's peak is measured right after its updates.
-                row_peak = matmul_peak(device, 1.0, sync, dtypes[precision])
-                achieved = flops * cql_rate / 1e9
-                print(
-                    f"{name:<7} {precision:<9} {'yes' if compiled else 'no':>7} {encoder_rate:>13.0f} "
-                    f"{cql_rate:>10.1f} {flops / 1e9:>14.3f} {achieved:>12.1f} {row_peak:>9.1f} "
-                    f"{achieved / row_peak:>8.0%} {warm_up if compiled else float('nan'):>9.1f}"
-                )
+                for part in ("cql", "encoder")
+            }
+            print(
+                f"{name:<7} bfloat16 / float32, the median of the repeats' ratios: CQL {ratios['cql']:.2f}x, "
+                f"encoder {ratios['encoder']:.2f}x"
+            )
     paper = PRESETS["paper"]
     rows = paper["batch_size"] * (1 + 3 * paper["cql_n_actions"])
     print(f"\nthe paper-size critic's matmuls alone ({rows} rows, forward and backward products, nothing else):")
