@@ -7,7 +7,7 @@ same run. A second table gives the encoder updates per second of every method of
 registry that has an encoder (batch 256, H = 8; CORRO's CVAE fitted for one epoch first, not timed).
 
     python benchmarks/dora_updates.py [--device cpu] [--seconds 10] [--precisions float32,bfloat16] [--compile]
-        [--threads N] [--repeats 3]
+        [--threads N] [--repeats 3] [--presets paper,cpu] [--main-only]
 
 The fused critic's matmuls alone, at the CQL step's own shapes, give the ceiling of its largest part. Each
 precision's rates are set against that precision's matmul peak, measured in the same run, right after the
@@ -227,7 +227,15 @@ def main() -> None:
     parser.add_argument("--compile", action="store_true", help="also time DORA(torch_compile=True)")
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     parser.add_argument("--repeats", type=int, default=3, help="interleaved repeats of each main-table row")
+    parser.add_argument("--presets", default=",".join(PRESETS), help="comma-separated: the main table's presets")
+    parser.add_argument(
+        "--main-only", action="store_true", help="only the main table (not the ceiling, learners and methods)"
+    )
     args = parser.parse_args()
+    presets = [p.strip() for p in args.presets.split(",") if p.strip()]
+    for name in presets:
+        if name not in PRESETS:
+            parser.error(f"unknown preset {name!r}: use one of {', '.join(PRESETS)}")
     # The FLOP counter's global module hooks make torch.compile warn that they fire twice; they count once.
     warnings.filterwarnings("ignore", message=r"Using `torch.compile\(module\)` when there are global hooks")
     if args.threads is not None:
@@ -249,7 +257,8 @@ def main() -> None:
         f"{'preset':<7} {'precision':<9} {'compile':>7} {'encoder upd/s':>13} {'CQL upd/s':>10} {'CQL GFLOP/upd':>14}"
         f" {'CQL GFLOP/s':>12} {'row peak':>9} {'of peak':>8} {'compile s':>9}"
     )
-    for name, preset in PRESETS.items():
+    for name in presets:
+        preset = PRESETS[name]
         rows = [
             Row(data, device, sync, precision, compiled, preset)
             for precision in precisions
@@ -278,6 +287,8 @@ def main() -> None:
                 f"{name:<7} bfloat16 / float32, the median of the repeats' ratios: CQL {ratios['cql']:.2f}x, "
                 f"encoder {ratios['encoder']:.2f}x"
             )
+    if args.main_only:
+        return
     paper = PRESETS["paper"]
     rows = paper["batch_size"] * (1 + 3 * paper["cql_n_actions"])
     print(f"\nthe paper-size critic's matmuls alone ({rows} rows, forward and backward products, nothing else):")

@@ -1,0 +1,71 @@
+"""The elementwise kernels around the fused critics' matmuls at the paper-size CQL step's shapes, and Adam.
+
+At the CQL step's shapes (2 critics x 7936 rows x 256 units: 256 states x (1 + 3 x 10) actions), each pass
+over an activation is a pass over 8 MB (bfloat16). This times, in milliseconds per call, the kernels that
+``EnsembleCritic``'s fused passes use against the ones autograd would: ``relu`` and its backward as float
+kernels and as integer kernels on the same bits (``sb3_dora.dora.policies._relu_``), the bias gradient's
+reduction, a plain copy for scale; and one Adam step of the paper-size critics' parameters, foreach against fused.
+
+    python benchmarks/critic_kernels.py [--threads N] [--calls 50]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import torch as th
+
+from sb3_dora.dora.policies import _SIGNED_VIEWS, EnsembleCritic, _relu_
+
+
+def per_call_ms(fn, calls: int) -> float:
+    fn()  # warm-up
+    start = time.perf_counter()
+    for _ in range(calls):
+        fn()
+    return (time.perf_counter() - start) / calls * 1e3
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
+    parser.add_argument("--calls", type=int, default=50)
+    args = parser.parse_args()
+    if args.threads is not None:
+        th.set_num_threads(args.threads)
+    print(f"torch {th.__version__}, threads {th.get_num_threads()}, shape (2, 7936, 256), ms per call")
+    print(f"{'kernel':<44} {'float32':>8} {'bfloat16':>9}")
+    rows: dict[str, list[float]] = {}
+    for dtype in (th.float32, th.bfloat16):
+        signed = _SIGNED_VIEWS[dtype]
+        h = th.randn(2, 7936, 256, dtype=dtype).relu_()  # a saved relu output
+        g = th.randn(2, 7936, 256, dtype=dtype)  # a gradient
+        x = g.clone()
+        kernels = {
+            "relu (autograd's forward)": lambda g=g: th.relu(g),
+            "relu_ in place, float kernel": lambda x=x: x.relu_(),
+            "relu in place, integer clamp (ours)": lambda x=x: _relu_(x),
+            "threshold_backward, float (autograd's)": lambda g=g, h=h: th.ops.aten.threshold_backward(g, h, 0),
+            "threshold_backward, integer views (ours)": lambda g=g, h=h, s=signed: th.ops.aten.threshold_backward(
+                g.view(s), h.view(s), 0
+            ),
+            "bias gradient: sum over the rows": lambda g=g: g.sum(1, keepdim=True),
+            "copy (for scale)": lambda g=g: g.clone(),
+        }
+        for name, fn in kernels.items():
+            rows.setdefault(name, []).append(per_call_ms(fn, args.calls))
+    for name, (f32, bf16) in rows.items():
+        print(f"{name:<44} {f32:>8.3f} {bf16:>9.3f}")
+
+    critic = EnsembleCritic(17 + 2 + 6, [256] * 3, n_critics=2)
+    for p in critic.parameters():
+        p.grad = th.randn_like(p) * 1e-3
+    print(f"\nAdam step of the paper-size twin critics ({sum(p.numel() for p in critic.parameters())} parameters)")
+    for kwargs in ({"foreach": True}, {"fused": True}):
+        optimizer = th.optim.Adam(critic.parameters(), lr=3e-4, **kwargs)
+        print(f"  {next(iter(kwargs)):<8} {per_call_ms(optimizer.step, args.calls * 2):.3f} ms")
+
+
+if __name__ == "__main__":
+    main()
