@@ -13,6 +13,7 @@ from conftest import TINY_DORA
 from sb3_dora import DORA
 from sb3_dora.dora.policies import EnsembleCritic
 from sb3_dora.learners import CQL, Batch, make_learner
+from sb3_dora.learners.base import polyak_update
 from sb3_dora.learners.cql import cql_penalty, sampled_actions
 from sb3_dora.learners.dynamics import GaussianEnsemble
 from sb3_dora.learners.edac import diversity_penalty
@@ -80,6 +81,17 @@ def test_cql_penalty_over_all_actions_and_the_authors_variant() -> None:
     # The authors': over the 3 kinds for each sample index (log(1 + e + 1) for both), then the mean.
     authors, _ = cql_penalty(_Model(authors=True), q_all, zeros, n_act=2)
     assert float(authors[0]) == pytest.approx(math.log(2 + math.e), rel=1e-6)
+
+
+def test_polyak_update_by_hand() -> None:
+    # target <- (1 - tau) target + tau param, tau = 0.25: (0, 4) -> 0.75 * (0, 4) + 0.25 * (2, -4) = (0.5, 2).
+    params = [th.tensor([2.0, -4.0]), th.tensor([[1.0]])]
+    targets = [th.tensor([0.0, 4.0]), th.tensor([[3.0]])]
+    polyak_update(params, targets, 0.25)
+    assert targets[0].tolist() == [0.5, 2.0] and targets[1].tolist() == [[2.5]]
+    assert params[0].tolist() == [2.0, -4.0]  # the source is left alone
+    with pytest.raises(ValueError, match="2 parameters against 1 target"):
+        polyak_update(params, targets[:1], 0.25)
 
 
 def test_the_penalty_samples_share_one_actor_pass_and_draw_independently(random_collected: Path) -> None:

@@ -9,11 +9,11 @@ SAC's actor loss and automatic entropy coefficient, which live here once.
 from __future__ import annotations
 
 import abc
+from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, ClassVar
 
 import torch as th
-from stable_baselines3.common.utils import polyak_update
 
 if TYPE_CHECKING:
     from sb3_dora.dora.dora import DORA
@@ -136,3 +136,13 @@ def critic_step(model: DORA, critic_loss: th.Tensor) -> None:
     critic_loss.backward()
     model.critic_optimizer.step()
     polyak_update(model.policy.critic.parameters(), model.policy.critic_target.parameters(), model.tau)
+
+
+@th.no_grad()
+def polyak_update(params: Iterable[th.Tensor], target_params: Iterable[th.Tensor], tau: float) -> None:
+    """SB3's ``polyak_update``, ``target <- (1 - tau) target + tau param``, as one foreach ``lerp`` over all the
+    tensors instead of five operations per tensor (the same update up to rounding)."""
+    params, target_params = list(params), list(target_params)
+    if len(params) != len(target_params):
+        raise ValueError(f"polyak_update: {len(params)} parameters against {len(target_params)} target parameters")
+    th._foreach_lerp_(target_params, params, tau)
