@@ -63,17 +63,29 @@ class EnsembleLinear(nn.Module):
 
 
 #: Integer views of the floating dtypes whose sign bit is the integer's: ``relu`` and its backward as integer
-#: kernels (see :func:`_relu_` and :class:`_EnsembleReLUNetwork`).
+#: kernels on CPUs (see :func:`_relu_` and :func:`_relu_backward`).
 _SIGNED_VIEWS = {th.bfloat16: th.int16, th.float16: th.int16, th.float32: th.int32, th.float64: th.int64}
 
 
 def _relu_(x: th.Tensor) -> th.Tensor:
-    """``relu`` in place, as an integer clamp of the same bits: a float is negative exactly where its bits, read as
-    a signed integer, are, and ``+0.0`` is the integer 0. In bfloat16 on a CPU this runs about 6x faster than
-    ``relu_``, which converts every element to float32 and back (benchmarks/RESULTS.md). The one difference from
-    ``relu``: a NaN with its sign bit set becomes 0."""
+    """``relu`` in place. On a CPU, as an integer clamp of the same bits: a float is negative exactly where its
+    bits, read as a signed integer, are, and ``+0.0`` is the integer 0. In bfloat16 this runs several times faster
+    than ``relu_``, which converts every element to float32 and back (``benchmarks/critic_kernels.py``). The one
+    difference from ``relu``: a NaN with its sign bit set becomes 0. Elsewhere (GPUs), ``relu_`` itself."""
+    if x.device.type != "cpu":
+        return x.relu_()
     x.view(_SIGNED_VIEWS[x.dtype]).clamp_min_(0)
     return x
+
+
+def _relu_backward(grad: th.Tensor, output: th.Tensor) -> th.Tensor:
+    """``relu``'s backward from its output, as autograd's ``threshold_backward``; on a CPU on the integer views of
+    the same bits (``output`` is ``+0.0`` or positive, so ``output <= 0`` is the integer's), in about half the
+    time of the bfloat16 kernel."""
+    if grad.device.type != "cpu":
+        return th.ops.aten.threshold_backward(grad, output, 0)
+    signed = _SIGNED_VIEWS[grad.dtype]
+    return th.ops.aten.threshold_backward(grad.view(signed), output.view(signed), 0).view(grad.dtype)
 
 
 class _EnsembleReLUNetwork(th.autograd.Function):
@@ -81,9 +93,9 @@ class _EnsembleReLUNetwork(th.autograd.Function):
     and ``relu`` (the same kernels, so the same values bit for bit), with two changes that matter in bfloat16 on a
     CPU, where the elementwise passes over the ``(n, 7936, 256)`` activations cost as much as the matmuls:
 
-    - ``relu`` runs in place on the matmul's output, as an integer clamp (:func:`_relu_`);
-    - its backward, ``threshold_backward``, runs on the integer views of the gradient and the saved output: the
-      same bits, in half the time of the bfloat16 kernel.
+    - ``relu`` runs in place on the matmul's output, on a CPU as an integer clamp (:func:`_relu_`);
+    - its backward, ``threshold_backward``, runs on a CPU on the integer views of the gradient and the saved
+      output (:func:`_relu_backward`): the same bits, in about half the time of the bfloat16 kernel.
 
     Inputs are the network's input ``(n, B, in)`` then each layer's weight ``(n, in, out)`` and bias
     ``(n, 1, out)``, already in the compute dtype; the gradients go back in that dtype (autocast's casts return
@@ -115,8 +127,7 @@ class _EnsembleReLUNetwork(th.autograd.Function):
         grads: list[th.Tensor | None] = [None] * (1 + 2 * n_layers)
         for i in reversed(range(n_layers)):
             if i < n_layers - 1:  # through the relu that made the next layer's input
-                signed = _SIGNED_VIEWS[grad.dtype]
-                grad = th.ops.aten.threshold_backward(grad.view(signed), inputs[i + 1].view(signed), 0).view(grad.dtype)
+                grad = _relu_backward(grad, inputs[i + 1])
             if needs[1 + 2 * i]:
                 grads[1 + 2 * i] = th.bmm(inputs[i].transpose(1, 2), grad)
             if needs[2 + 2 * i]:
