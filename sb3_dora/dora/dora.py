@@ -487,7 +487,7 @@ class DORA(OfflineAlgorithm):
 
     def _adam(self, parameters: Iterable[th.Tensor], lr: float) -> th.optim.Adam:
         """Adam with its fused kernel where the device has one (CPU, CUDA): one pass over each parameter instead
-        of a dozen (2.5x faster on the paper-size critics, benchmarks/RESULTS.md); the same update up to
+        of a dozen (2.2x faster on the paper-size critics, ``benchmarks/critic_kernels.py``); the same update up to
         rounding."""
         return th.optim.Adam(parameters, lr=lr, fused=self.device.type in ("cpu", "cuda"))
 

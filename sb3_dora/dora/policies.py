@@ -80,8 +80,8 @@ def _relu_(x: th.Tensor) -> th.Tensor:
 
 def _relu_backward(grad: th.Tensor, output: th.Tensor) -> th.Tensor:
     """``relu``'s backward from its output, as autograd's ``threshold_backward``; on a CPU on the integer views of
-    the same bits (``output`` is ``+0.0`` or positive, so ``output <= 0`` is the integer's), in about half the
-    time of the bfloat16 kernel."""
+    the same bits (``output`` is ``+0.0`` or positive, so ``output <= 0`` is the integer's), faster than the bfloat16
+    kernel (1.3x in ``benchmarks/critic_kernels.py``'s run in benchmarks/RESULTS.md)."""
     if grad.device.type != "cpu":
         return th.ops.aten.threshold_backward(grad, output, 0)
     signed = _SIGNED_VIEWS[grad.dtype]
@@ -95,7 +95,7 @@ class _EnsembleReLUNetwork(th.autograd.Function):
 
     - ``relu`` runs in place on the matmul's output, on a CPU as an integer clamp (:func:`_relu_`);
     - its backward, ``threshold_backward``, runs on a CPU on the integer views of the gradient and the saved
-      output (:func:`_relu_backward`): the same bits, in about half the time of the bfloat16 kernel.
+      output (:func:`_relu_backward`): the same bits, faster than the bfloat16 kernel.
 
     Inputs are the network's input ``(n, B, in)`` then each layer's weight ``(n, in, out)`` and bias
     ``(n, 1, out)``, already in the compute dtype; the gradients go back in that dtype (autocast's casts return
