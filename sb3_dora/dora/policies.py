@@ -142,9 +142,9 @@ class EnsembleCritic(nn.Module):
     """Twin (or more) Q-networks fused into one batched network, so both critics cost one matmul per layer.
 
     With ReLU activations, the forward and backward passes run as one autograd function
-    (:class:`_EnsembleReLUNetwork`) that gives the same values as the layers of :attr:`net` and half the time of
-    their elementwise passes in bfloat16; ``net`` itself stays the network's definition (and its state dict's),
-    and EDAC's second-order penalty calls it directly.
+    (:class:`_EnsembleReLUNetwork`) that gives the same values as the layers of :attr:`net`, with faster
+    elementwise passes in bfloat16 on CPUs (benchmarks/RESULTS.md); ``net`` itself stays the network's definition
+    (and its state dict's), and EDAC's second-order penalty calls it directly.
 
     :param in_dim: size of ``[s, z, a]``
     :param net_arch: hidden layer sizes

@@ -204,7 +204,7 @@ class COMBO(OfflineLearner):
 
         sampled, sampled_log_density, next_actions = sampled_actions(model, mixed, n_act)
         target_q = deterministic_target(model, critic_target, mixed, next_actions)  # on the mixed batch, as CQL's
-        q_all = data_and_sampled_q(model, critic, mixed, sampled, sampled_log_density)
+        q_all = data_and_sampled_q(model, critic, mixed, sampled)
         q_data = q_all[:, 0]
         td_loss = (q_data - target_q).square().mean(dim=-1).sum()
         # Conservative term: soft maximum at the mixed states, minus Q of the real transitions only.

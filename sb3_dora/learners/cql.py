@@ -91,14 +91,11 @@ def deterministic_target(model: DORA, critic_target: Any, batch: Batch, next_act
         return batch.rewards + model.gamma * batch.not_done * next_q
 
 
-def data_and_sampled_q(
-    model: DORA, critic: Any, batch: Batch, sampled: th.Tensor, sampled_log_density: th.Tensor
-) -> th.Tensor:
+def data_and_sampled_q(model: DORA, critic: Any, batch: Batch, sampled: th.Tensor) -> th.Tensor:
     """Q of the data action and of the ``3n`` sampled actions (:func:`sampled_actions`), all at ``(s, z)``, in one
     fused pass of the critics.
 
     :param sampled: the sampled actions ``(3n, B, |A|)``
-    :param sampled_log_density: their log-densities ``(3n, B)``
     :return: ``q_all`` ``(n_critics, 1 + 3n, B)`` (the data action first)
     """
     all_actions = th.cat([batch.actions.unsqueeze(0), sampled])  # (1 + 3n, B, |A|)
@@ -119,7 +116,7 @@ class CQL(OfflineLearner):
         logs = actor_and_entropy_step(model, batch, critic)
         sampled, sampled_log_density, next_actions = sampled_actions(model, batch, n_act)
         target_q = deterministic_target(model, critic_target, batch, next_actions)
-        q_all = data_and_sampled_q(model, critic, batch, sampled, sampled_log_density)
+        q_all = data_and_sampled_q(model, critic, batch, sampled)
         penalty, q_data = cql_penalty(model, q_all, sampled_log_density, n_act)
         td_loss = (q_data - target_q).square().mean(dim=-1).sum()
         critic_loss = td_loss + model.cql_weight * penalty.sum()
