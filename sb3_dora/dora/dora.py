@@ -511,11 +511,18 @@ class DORA(OfflineAlgorithm):
         size = self.batch_size if n is None else n
         idx = th.as_tensor(self._rng.integers(len(self.dataset), size=size), device=self.device)
         obs, next_obs = labels["observations"][idx], labels["next_observations"][idx]
+        actor_in = th.cat([obs, labels["z"][idx]], dim=-1)  # [s, z]
+        next_actor_in = th.cat([next_obs, labels["z_next"][idx]], dim=-1)  # [s', z']
+        if self.critic_task_mean_noise is None:  # the critics see the actor's [s, z]: the same tensors
+            critic_in, next_critic_in = actor_in, next_actor_in
+        else:
+            critic_in = th.cat([obs, self._critic_context(labels, idx, "z")], dim=-1)
+            next_critic_in = th.cat([next_obs, self._critic_context(labels, idx, "z_next")], dim=-1)
         return Batch(
-            actor_in=th.cat([obs, labels["z"][idx]], dim=-1),  # [s, z]
-            next_actor_in=th.cat([next_obs, labels["z_next"][idx]], dim=-1),  # [s', z']
-            critic_in=th.cat([obs, self._critic_context(labels, idx, "z")], dim=-1),
-            next_critic_in=th.cat([next_obs, self._critic_context(labels, idx, "z_next")], dim=-1),
+            actor_in=actor_in,
+            next_actor_in=next_actor_in,
+            critic_in=critic_in,
+            next_critic_in=next_critic_in,
             actions=labels["actions"][idx],
             rewards=labels["rewards"][idx],
             not_done=1.0 - labels["terminated"][idx],
