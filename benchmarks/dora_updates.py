@@ -219,6 +219,15 @@ class Row:
         return statistics.median(getattr(self, name))
 
 
+def _names(parser: argparse.ArgumentParser, text: str, known: dict) -> list[str]:
+    """:return: the comma-separated names of ``text``, each one of ``known`` (else the parser's error)."""
+    names = [name.strip() for name in text.split(",") if name.strip()]
+    for name in names:
+        if name not in known:
+            parser.error(f"unknown name {name!r}: use one of {', '.join(known)}")
+    return names
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--device", default="cpu")
@@ -232,10 +241,8 @@ def main() -> None:
         "--main-only", action="store_true", help="only the main table (not the ceiling, learners and methods)"
     )
     args = parser.parse_args()
-    presets = [p.strip() for p in args.presets.split(",") if p.strip()]
-    for name in presets:
-        if name not in PRESETS:
-            parser.error(f"unknown preset {name!r}: use one of {', '.join(PRESETS)}")
+    dtypes = {"float32": th.float32, "bfloat16": th.bfloat16}
+    presets, precisions = _names(parser, args.presets, PRESETS), _names(parser, args.precisions, dtypes)
     # The FLOP counter's global module hooks make torch.compile warn that they fire twice; they count once.
     warnings.filterwarnings("ignore", message=r"Using `torch.compile\(module\)` when there are global hooks")
     if args.threads is not None:
@@ -243,8 +250,6 @@ def main() -> None:
     device = th.device(args.device)
     sync = th.cuda.synchronize if device.type == "cuda" else (lambda: None)
     data = synthetic_dataset()
-    precisions = [p.strip() for p in args.precisions.split(",") if p.strip()]
-    dtypes = {"float32": th.float32, "bfloat16": th.bfloat16}
     peaks = {p: matmul_peak(device, args.seconds / 2, sync, dtypes[p]) for p in precisions}
     print(f"device {device}, torch threads {th.get_num_threads()}")
     for precision, peak in peaks.items():

@@ -23,6 +23,8 @@ from torch.utils.flop_counter import FlopCounterMode
 
 
 def matmul_peak(seconds: float) -> float:
+    """GFLOP/s of a float32 2048^3 matmul, as ``dora_updates.py`` measures it (restated here: this script runs where
+    d3rlpy is installed, not necessarily sb3-dora)."""
     a, b = th.randn(2048, 2048), th.randn(2048, 2048)
     a @ b
     n, start = 0, time.perf_counter()
