@@ -63,7 +63,7 @@ class EnsembleLinear(nn.Module):
 
 
 #: Integer views of the floating dtypes whose sign bit is the integer's: ``relu`` and its backward as integer
-#: kernels on CPUs (see :func:`_relu_` and :func:`_relu_backward`).
+#: kernels on CPUs (see :func:`_relu_` and :func:`_relu_backward_`).
 _SIGNED_VIEWS = {th.bfloat16: th.int16, th.float16: th.int16, th.float32: th.int32, th.float64: th.int64}
 
 
@@ -78,14 +78,21 @@ def _relu_(x: th.Tensor) -> th.Tensor:
     return x
 
 
-def _relu_backward(grad: th.Tensor, output: th.Tensor) -> th.Tensor:
-    """``relu``'s backward from its output, as autograd's ``threshold_backward``; on a CPU on the integer views of
-    the same bits (``output`` is ``+0.0`` or positive, so ``output <= 0`` is the integer's), faster than the bfloat16
-    kernel (1.3x in ``benchmarks/critic_kernels.py``'s run in benchmarks/RESULTS.md)."""
+def _relu_backward_(grad: th.Tensor, output: th.Tensor) -> th.Tensor:
+    """``relu``'s backward from its output, as autograd's ``threshold_backward``, written in place into ``grad``
+    (which the caller owns): the pass then writes back the lines it has just read instead of fresh memory, about
+    twice as fast on a CPU at the CQL step's 8 MB activations (``benchmarks/critic_kernels.py``). On a CPU it runs
+    on the integer views of the same bits (``output`` is ``+0.0`` or positive, so ``output <= 0`` is the
+    integer's), faster than the bfloat16 kernel, which converts every element to float32 and back.
+
+    :return: ``grad``, zeroed where ``output`` is
+    """
     if grad.device.type != "cpu":
-        return th.ops.aten.threshold_backward(grad, output, 0)
+        return th.ops.aten.threshold_backward.grad_input(grad, output, 0, grad_input=grad)
     signed = _SIGNED_VIEWS[grad.dtype]
-    return th.ops.aten.threshold_backward(grad.view(signed), output.view(signed), 0).view(grad.dtype)
+    grad_bits = grad.view(signed)
+    th.ops.aten.threshold_backward.grad_input(grad_bits, output.view(signed), 0, grad_input=grad_bits)
+    return grad
 
 
 class _EnsembleReLUNetwork(th.autograd.Function):
@@ -94,8 +101,8 @@ class _EnsembleReLUNetwork(th.autograd.Function):
     CPU, where the elementwise passes over the ``(n, 7936, 256)`` activations cost as much as the matmuls:
 
     - ``relu`` runs in place on the matmul's output, on a CPU as an integer clamp (:func:`_relu_`);
-    - its backward, ``threshold_backward``, runs on a CPU on the integer views of the gradient and the saved
-      output (:func:`_relu_backward`): the same bits, faster than the bfloat16 kernel.
+    - its backward, ``threshold_backward``, runs in place on the gradient (which this backward made), on a CPU on
+      the integer views of the gradient and the saved output (:func:`_relu_backward_`): the same bits, faster.
 
     Inputs are the network's input ``(n, B, in)`` then each layer's weight ``(n, in, out)`` and bias
     ``(n, 1, out)``, already in the compute dtype; the gradients go back in that dtype (autocast's casts return
@@ -127,7 +134,7 @@ class _EnsembleReLUNetwork(th.autograd.Function):
         grads: list[th.Tensor | None] = [None] * (1 + 2 * n_layers)
         for i in reversed(range(n_layers)):
             if i < n_layers - 1:  # through the relu that made the next layer's input
-                grad = _relu_backward(grad, inputs[i + 1])
+                grad = _relu_backward_(grad, inputs[i + 1])  # grad: this backward's own
             if needs[1 + 2 * i]:
                 grads[1 + 2 * i] = th.bmm(inputs[i].transpose(1, 2), grad)
             if needs[2 + 2 * i]:

@@ -1,0 +1,149 @@
+"""Where one CQL update's time goes: the real ``CQL.update``, timed part by part, in both precisions.
+
+Each function that ``sb3_dora.learners.cql.CQL.update`` calls is wrapped with a timer in the module it is looked
+up in, so the update that runs is the library's own, in its own order; the critics' backward pass and their
+optimizer step are timed apart inside ``critic_step``. "batch and losses" is the rest: drawing and labelling the
+batch, and the loss arithmetic between the parts. The precisions take turns step by step, so that a slow spell
+of the machine falls on both; each figure is the median over the steps, in milliseconds.
+
+Only the critics' CQL pass, forward and backward, runs at ``batch x (1 + 3 cql_n_actions)`` rows (7936 in the
+paper preset: 256 states x (1 + 3 x 10) actions); every other part runs networks on ``batch`` or ``2 batch``
+rows.
+
+    python benchmarks/cql_phases.py [--steps 60] [--threads N] [--presets paper,cpu] [--precisions ...]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+from collections import defaultdict
+from collections.abc import Callable
+
+import torch as th
+from dora_updates import PRESETS, synthetic_dataset
+
+import sb3_dora.learners.base as base
+import sb3_dora.learners.cql as cql
+from sb3_dora import DORA
+
+#: The parts of CQL.update, by the function that runs each (in the module where CQL.update looks it up).
+PARTS = ["actor_and_entropy_step", "sampled_actions", "deterministic_target", "data_and_sampled_q", "cql_penalty"]
+
+
+def part_labels(batch_size: int, n_actions: int) -> dict[str, str]:
+    """:return: what each timed part is, with the rows its networks run on."""
+    return {
+        "actor_and_entropy_step": f"actor and entropy steps ({batch_size} rows)",
+        "sampled_actions": f"penalty's samples: actor at s, s' ({2 * batch_size} rows)",
+        "deterministic_target": f"target critics at s' ({batch_size} rows)",
+        "data_and_sampled_q": f"critics' CQL pass, forward ({batch_size * (1 + 3 * n_actions)} rows)",
+        "cql_penalty": "logsumexp penalty",
+        "critic_backward": f"critics' CQL pass, backward ({batch_size * (1 + 3 * n_actions)} rows)",
+        "critic_optimizer": "critics' Adam step",
+        "polyak": "target critics' Polyak update",
+        "rest": "batch and losses",
+        "total": "the whole update",
+    }
+
+
+class Timers:
+    """Wall time per named part of the step now running."""
+
+    def __init__(self) -> None:
+        self.step: dict[str, float] = defaultdict(float)
+
+    def wrap(self, name: str, fn: Callable) -> Callable:
+        def timed(*args, **kwargs):
+            start = time.perf_counter()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                self.step[name] += time.perf_counter() - start
+
+        return timed
+
+
+def instrument(models: list[DORA], timers: Timers) -> Callable[[], None]:
+    """Wrap the parts of the CQL update with ``timers``: the functions ``CQL.update`` calls, and inside
+    ``critic_step`` the models' critic optimizer steps and the Polyak update (its backward pass is the rest of
+    ``critic_step``). :return: a function that undoes it."""
+    originals = {name: getattr(cql, name) for name in [*PARTS, "critic_step"]}
+    for name, fn in originals.items():
+        setattr(cql, name, timers.wrap(name, fn))
+    original_polyak = base.polyak_update
+    base.polyak_update = timers.wrap("polyak", original_polyak)
+    for model in models:
+        model.critic_optimizer.step = timers.wrap("critic_optimizer", model.critic_optimizer.step)
+
+    def undo() -> None:
+        for name, fn in originals.items():
+            setattr(cql, name, fn)
+        base.polyak_update = original_polyak
+        for model in models:
+            del model.critic_optimizer.step  # the class's method again
+
+    return undo
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--steps", type=int, default=60, help="timed updates per precision")
+    parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
+    parser.add_argument("--presets", default="paper", help=f"comma-separated, of: {', '.join(PRESETS)}")
+    parser.add_argument("--precisions", default="float32,bfloat16", help="comma-separated: float32, bfloat16")
+    args = parser.parse_args()
+    presets = [name.strip() for name in args.presets.split(",") if name.strip()]
+    precisions = [name.strip() for name in args.precisions.split(",") if name.strip()]
+    for name in presets:
+        if name not in PRESETS:
+            parser.error(f"unknown preset {name!r}: use one of {', '.join(PRESETS)}")
+    for name in precisions:
+        if name not in ("float32", "bfloat16"):
+            parser.error(f"unknown precision {name!r}: use float32 or bfloat16")
+    if args.threads is not None:
+        th.set_num_threads(args.threads)
+    print(f"torch {th.__version__}, threads {th.get_num_threads()}, median ms per update over {args.steps} updates")
+    data = synthetic_dataset()
+    for preset in presets:
+        models = {}
+        for precision in precisions:
+            model = DORA(dataset=data, encoder_steps=0, device="cpu", seed=0, precision=precision, **PRESETS[preset])
+            model.train_encoder(0)
+            labels = model._label_transitions()
+            for _ in range(3):  # warm-up
+                model._offline_step(labels)
+            models[precision] = (model, labels)
+        times: dict[str, dict[str, list[float]]] = {p: defaultdict(list) for p in precisions}
+        timers = Timers()
+        undo = instrument([model for model, _ in models.values()], timers)
+        try:
+            for _ in range(args.steps):
+                for precision, (model, labels) in models.items():  # the precisions take turns
+                    timers.step.clear()
+                    start = time.perf_counter()
+                    model._offline_step(labels)
+                    total = time.perf_counter() - start
+                    parts = dict(timers.step)
+                    # critic_step's own time, less the optimizer step and the Polyak update it ran: its backward
+                    parts["critic_backward"] = parts.pop("critic_step") - parts["critic_optimizer"] - parts["polyak"]
+                    for part, seconds in parts.items():
+                        times[precision][part].append(seconds * 1e3)
+                    times[precision]["rest"].append((total - sum(parts.values())) * 1e3)
+                    times[precision]["total"].append(total * 1e3)
+        finally:
+            undo()
+        print(f"\npreset {preset}")
+        print(f"{'part':<48}" + "".join(f" {p:>9} {'share':>6}" for p in precisions))
+        for part, label in part_labels(PRESETS[preset]["batch_size"], PRESETS[preset]["cql_n_actions"]).items():
+            cells = ""
+            for precision in precisions:
+                median = statistics.median(times[precision][part])
+                share = median / statistics.median(times[precision]["total"])
+                cells += f" {median:>9.2f} {share:>6.0%}"
+            print(f"{label:<48}{cells}")
+
+
+if __name__ == "__main__":
+    main()
