@@ -8,7 +8,7 @@ import torch as th
 from torch.distributions import Normal, TransformedDistribution
 from torch.distributions.transforms import TanhTransform
 
-from sb3_dora.dora.policies import EnsembleCritic, SquashedGaussianActor, _relu_
+from sb3_dora.dora.policies import EnsembleCritic, SquashedGaussianActor, _relu_, _relu_backward_
 
 
 def test_squashed_gaussian_log_prob_matches_torch() -> None:
@@ -73,6 +73,16 @@ def test_the_integer_relu_is_relu() -> None:
         x = th.tensor(values, dtype=dtype)
         assert th.equal(_relu_(x.clone()), th.relu(x))
         assert _relu_(x.clone()).data_ptr() != x.data_ptr()  # clone: in place on the copy, not on x
+
+
+def test_the_relu_backward_zeroes_the_gradient_in_place_where_the_output_is_zero() -> None:
+    output = [0.0, 0.0, 1e-30, 2.25, float("inf"), 0.0]  # a relu's outputs: +0.0 where the input was not positive
+    grad = [1.5, -2.0, 3.0, -4.0, 5.0, float("nan")]
+    for dtype in (th.float32, th.bfloat16):
+        g = th.tensor(grad, dtype=dtype)
+        result = _relu_backward_(g, th.tensor(output, dtype=dtype))
+        assert result.data_ptr() == g.data_ptr()  # in place
+        assert th.equal(result, th.tensor([0.0, 0.0, 3.0, -4.0, 5.0, 0.0], dtype=dtype))
 
 
 def test_the_fused_network_refuses_a_second_order_gradient() -> None:

@@ -87,11 +87,11 @@ def _relu_backward_(grad: th.Tensor, output: th.Tensor) -> th.Tensor:
 
     :return: ``grad``, zeroed where ``output`` is
     """
-    if grad.device.type != "cpu":
-        return th.ops.aten.threshold_backward.grad_input(grad, output, 0, grad_input=grad)
-    signed = _SIGNED_VIEWS[grad.dtype]
-    grad_bits = grad.view(signed)
-    th.ops.aten.threshold_backward.grad_input(grad_bits, output.view(signed), 0, grad_input=grad_bits)
+    bits, output_bits = grad, output
+    if grad.device.type == "cpu":
+        signed = _SIGNED_VIEWS[grad.dtype]
+        bits, output_bits = grad.view(signed), output.view(signed)
+    th.ops.aten.threshold_backward.grad_input(bits, output_bits, 0, grad_input=bits)
     return grad
 
 
