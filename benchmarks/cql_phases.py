@@ -3,14 +3,16 @@
 Each function that ``sb3_dora.learners.cql.CQL.update`` calls is wrapped with a timer in the module it is looked
 up in, so the update that runs is the library's own, in its own order; the critics' backward pass and their
 optimizer step are timed apart inside ``critic_step``. "batch and losses" is the rest: drawing and labelling the
-batch, and the loss arithmetic between the parts. The precisions take turns step by step, so that a slow spell
-of the machine falls on both; each figure is the median over the steps, in milliseconds.
+batch, and the loss arithmetic between the parts. The precisions take turns in blocks of ``--steps`` updates
+(after 3 untimed ones: taking turns at every update would charge each precision for the other's churn of the
+caches and the allocator), so that a slow spell of the machine falls on both; each figure is the median over
+the timed updates, in milliseconds.
 
 Only the critics' CQL pass, forward and backward, runs at ``batch x (1 + 3 cql_n_actions)`` rows (7936 in the
 paper preset: 256 states x (1 + 3 x 10) actions); every other part runs networks on ``batch`` or ``2 batch``
 rows.
 
-    python benchmarks/cql_phases.py [--steps 60] [--threads N] [--presets paper,cpu] [--precisions ...]
+    python benchmarks/cql_phases.py [--rounds 6] [--steps 10] [--threads N] [--presets paper,cpu] [--precisions ...]
 """
 
 from __future__ import annotations
@@ -89,7 +91,8 @@ def instrument(models: list[DORA], timers: Timers) -> Callable[[], None]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--steps", type=int, default=60, help="timed updates per precision")
+    parser.add_argument("--rounds", type=int, default=6, help="blocks of updates per precision, taking turns")
+    parser.add_argument("--steps", type=int, default=10, help="timed updates per block")
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     parser.add_argument("--presets", default="paper", help=f"comma-separated, of: {', '.join(PRESETS)}")
     parser.add_argument("--precisions", default="float32,bfloat16", help="comma-separated: float32, bfloat16")
@@ -104,7 +107,10 @@ def main() -> None:
             parser.error(f"unknown precision {name!r}: use float32 or bfloat16")
     if args.threads is not None:
         th.set_num_threads(args.threads)
-    print(f"torch {th.__version__}, threads {th.get_num_threads()}, median ms per update over {args.steps} updates")
+    print(
+        f"torch {th.__version__}, threads {th.get_num_threads()}, median ms per update over {args.rounds} blocks "
+        f"of {args.steps} updates"
+    )
     data = synthetic_dataset()
     for preset in presets:
         models = {}
@@ -119,19 +125,24 @@ def main() -> None:
         timers = Timers()
         undo = instrument([model for model, _ in models.values()], timers)
         try:
-            for _ in range(args.steps):
-                for precision, (model, labels) in models.items():  # the precisions take turns
-                    timers.step.clear()
-                    start = time.perf_counter()
-                    model._offline_step(labels)
-                    total = time.perf_counter() - start
-                    parts = dict(timers.step)
-                    # critic_step's own time, less the optimizer step and the Polyak update it ran: its backward
-                    parts["critic_backward"] = parts.pop("critic_step") - parts["critic_optimizer"] - parts["polyak"]
-                    for part, seconds in parts.items():
-                        times[precision][part].append(seconds * 1e3)
-                    times[precision]["rest"].append((total - sum(parts.values())) * 1e3)
-                    times[precision]["total"].append(total * 1e3)
+            for _ in range(args.rounds):
+                for precision, (model, labels) in models.items():  # the precisions take turns, block by block
+                    for _ in range(3):  # untimed: the other precision's block has just churned caches and allocator
+                        model._offline_step(labels)
+                    for _ in range(args.steps):
+                        timers.step.clear()
+                        start = time.perf_counter()
+                        model._offline_step(labels)
+                        total = time.perf_counter() - start
+                        parts = dict(timers.step)
+                        # critic_step's own time, less the optimizer step and the Polyak update it ran: its backward
+                        parts["critic_backward"] = (
+                            parts.pop("critic_step") - parts["critic_optimizer"] - parts["polyak"]
+                        )
+                        for part, seconds in parts.items():
+                            times[precision][part].append(seconds * 1e3)
+                        times[precision]["rest"].append((total - sum(parts.values())) * 1e3)
+                        times[precision]["total"].append(total * 1e3)
         finally:
             undo()
         print(f"\npreset {preset}")

@@ -5,8 +5,10 @@ over an activation is a pass over 8 MB (bfloat16). This times, in milliseconds p
 ``EnsembleCritic``'s fused passes use against the ones autograd would: ``relu`` and its backward as float
 kernels and as integer kernels on the same bits (``_relu_`` and ``_relu_backward_`` of
 ``sb3_dora.dora.policies``; the backward into a new tensor, as autograd's, and in place), the bias gradient's
-reduction, a plain copy for scale; and one Adam step of the paper-size critics' parameters, foreach against
-fused.
+reduction, a plain copy for scale; one Adam step of the paper-size critics' parameters, foreach against
+fused; and single matmuls at the shapes of a DORA update (the critics' CQL pass, the actor's and the critics'
+256- and 512-row passes, the GRU encoder's input projection and recurrent step), where bfloat16's fixed cost per
+call shows.
 
     python benchmarks/critic_kernels.py [--threads N] [--calls 50]
 """
@@ -27,6 +29,16 @@ def per_call_ms(fn, calls: int) -> float:
     for _ in range(calls):
         fn()
     return (time.perf_counter() - start) / calls * 1e3
+
+
+#: Matmul shapes of a paper-size DORA update, (M, K, N); each timed as the best of 5 runs of calls.
+MATMULS = {
+    "critics' CQL pass, one member (7936, 256, 256)": (7936, 256, 256),
+    "GRU input projection (2048, 128, 192)": (2048, 128, 192),
+    "actor at s and s' (512, 256, 256)": (512, 256, 256),
+    "actor or critic at s (256, 256, 256)": (256, 256, 256),
+    "GRU recurrent step (256, 64, 192)": (256, 64, 192),
+}
 
 
 def main() -> None:
@@ -68,6 +80,17 @@ def main() -> None:
     for kwargs in ({"foreach": True}, {"fused": True}):
         optimizer = th.optim.Adam(critic.parameters(), lr=3e-4, **kwargs)
         print(f"  {next(iter(kwargs)):<8} {per_call_ms(optimizer.step, args.calls * 2):.3f} ms")
+
+    print(f"\n{'matmul (M, K) x (K, N)':<44} {'float32':>16} {'bfloat16':>16}   (us per call, GFLOP/s)")
+    for label, (m, k, n) in MATMULS.items():
+        cells = ""
+        for dtype in (th.float32, th.bfloat16):
+            a, b = th.randn(m, k, dtype=dtype), th.randn(k, n, dtype=dtype)
+            seconds = (
+                min(per_call_ms(lambda a=a, b=b: a @ b, max(3, 2 * args.calls * 256 // m)) for _ in range(5)) / 1e3
+            )
+            cells += f" {seconds * 1e6:>8.1f} {2 * m * k * n / seconds / 1e9:>7.0f}"
+        print(f"{label:<44}{cells}")
 
 
 if __name__ == "__main__":
