@@ -85,6 +85,13 @@ def test_the_relu_backward_zeroes_the_gradient_in_place_where_the_output_is_zero
         assert th.equal(result, th.tensor([0.0, 0.0, 3.0, -4.0, 5.0, 0.0], dtype=dtype))
 
 
+def test_the_relu_kernels_off_cpus_are_valid_calls_of_the_float_kernels() -> None:
+    # No GPU in CI: the meta device takes the non-CPU branches and checks each call's arguments and shapes.
+    output, grad = th.empty(2, 7, 3, device="meta"), th.empty(2, 7, 3, device="meta")
+    assert _relu_(output) is output
+    assert _relu_backward_(grad, output) is grad
+
+
 def test_the_fused_network_refuses_a_second_order_gradient() -> None:
     # EDAC's penalty needs one; it goes through the plain layers (critic.net), which give it.
     critic = EnsembleCritic(4, [8], n_critics=2)
