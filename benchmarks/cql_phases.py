@@ -2,17 +2,19 @@
 
 Each function that ``sb3_dora.learners.cql.CQL.update`` calls is wrapped with a timer in the module it is looked
 up in, so the update that runs is the library's own, in its own order; the critics' backward pass and their
-optimizer step are timed apart inside ``critic_step``. "batch and losses" is the rest: drawing and labelling the
+optimizer step are timed apart inside ``critic_step``. "batch and losses" is the rest: drawing the
 batch, and the loss arithmetic between the parts. The precisions take turns in blocks of ``--steps`` updates
 (after 3 untimed ones: taking turns at every update would charge each precision for the other's churn of the
 caches and the allocator), so that a slow spell of the machine falls on both; each figure is the median over
-the timed updates, in milliseconds.
+the timed updates, in milliseconds. On a GPU (``--device cuda``) each part waits for the device's queue before
+and after it, so that each part's time is its own (the update then runs slower than it would unsynchronised).
 
 Only the critics' CQL pass, forward and backward, runs at ``batch x (1 + 3 cql_n_actions)`` rows (7936 in the
 paper preset: 256 states x (1 + 3 x 10) actions); every other part runs networks on ``batch`` or ``2 batch``
 rows.
 
-    python benchmarks/cql_phases.py [--rounds 6] [--steps 10] [--threads N] [--presets paper,cpu] [--precisions ...]
+    python benchmarks/cql_phases.py [--device cpu] [--rounds 6] [--steps 10] [--threads N] [--presets paper,cpu]
+        [--precisions float32,bfloat16]
 """
 
 from __future__ import annotations
@@ -51,17 +53,23 @@ def part_labels(batch_size: int, n_actions: int) -> dict[str, str]:
 
 
 class Timers:
-    """Wall time per named part of the step now running."""
+    """Wall time per named part of the step now running.
 
-    def __init__(self) -> None:
+    :param sync: waits for the device's queued work (CUDA), so that each part's time is its own
+    """
+
+    def __init__(self, sync: Callable[[], None]) -> None:
         self.step: dict[str, float] = defaultdict(float)
+        self.sync = sync
 
     def wrap(self, name: str, fn: Callable) -> Callable:
         def timed(*args, **kwargs):
+            self.sync()
             start = time.perf_counter()
             try:
                 return fn(*args, **kwargs)
             finally:
+                self.sync()
                 self.step[name] += time.perf_counter() - start
 
         return timed
@@ -93,6 +101,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--rounds", type=int, default=6, help="blocks of updates per precision, taking turns")
     parser.add_argument("--steps", type=int, default=10, help="timed updates per block")
+    parser.add_argument("--device", default="cpu")
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     parser.add_argument("--presets", default="paper", help=f"comma-separated, of: {', '.join(PRESETS)}")
     parser.add_argument("--precisions", default="float32,bfloat16", help="comma-separated: float32, bfloat16")
@@ -108,21 +117,24 @@ def main() -> None:
     if args.threads is not None:
         th.set_num_threads(args.threads)
     print(
-        f"torch {th.__version__}, threads {th.get_num_threads()}, median ms per update over {args.rounds} blocks "
+        f"torch {th.__version__}, device {args.device}, threads {th.get_num_threads()}, median ms per update over "
+        f"{args.rounds} blocks "
         f"of {args.steps} updates"
     )
+    device = th.device(args.device)
+    sync = th.cuda.synchronize if device.type == "cuda" else (lambda: None)
     data = synthetic_dataset()
     for preset in presets:
         models = {}
         for precision in precisions:
-            model = DORA(dataset=data, encoder_steps=0, device="cpu", seed=0, precision=precision, **PRESETS[preset])
+            model = DORA(dataset=data, encoder_steps=0, device=device, seed=0, precision=precision, **PRESETS[preset])
             model.train_encoder(0)
             labels = model._label_transitions()
             for _ in range(3):  # warm-up
                 model._offline_step(labels)
             models[precision] = (model, labels)
         times: dict[str, dict[str, list[float]]] = {p: defaultdict(list) for p in precisions}
-        timers = Timers()
+        timers = Timers(sync)
         undo = instrument([model for model, _ in models.values()], timers)
         try:
             for _ in range(args.rounds):
@@ -131,8 +143,10 @@ def main() -> None:
                         model._offline_step(labels)
                     for _ in range(args.steps):
                         timers.step.clear()
+                        sync()
                         start = time.perf_counter()
                         model._offline_step(labels)
+                        sync()
                         total = time.perf_counter() - start
                         parts = dict(timers.step)
                         # critic_step's own time, less the optimizer step and the Polyak update it ran: its backward
