@@ -11,6 +11,7 @@ import io
 import math
 import os
 import time
+import warnings
 from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any, TypeVar
@@ -25,6 +26,46 @@ from tqdm.auto import tqdm
 from sb3_dora.checkpoint import Checkpointer
 
 SelfOffline = TypeVar("SelfOffline", bound="OfflineAlgorithm")
+
+#: Training precisions (``precision=...`` of DORA and Prompt-DT).
+PRECISIONS = ("float32", "bfloat16")
+
+
+def native_bfloat16(device: th.device) -> bool:
+    """Whether ``device`` multiplies bfloat16 matrices in hardware: a CPU with AMX or AVX-512 BF16, a CUDA GPU
+    of compute capability 8.0 or more. Elsewhere bfloat16 is emulated through float32, usually slower than
+    float32 itself. True where torch cannot tell (another device type, or a torch without the CPU probes).
+
+    :param device: the training device
+    """
+    if device.type == "cpu":
+        probes = [getattr(th.cpu, name, None) for name in ("_is_amx_tile_supported", "_is_avx512_bf16_supported")]
+        return any(probe is None or probe() for probe in probes)
+    if device.type == "cuda":
+        try:
+            return th.cuda.is_bf16_supported(including_emulation=False)
+        except TypeError:  # a torch before the argument, whose answer counts no emulation
+            return th.cuda.is_bf16_supported()
+    return True
+
+
+def check_precision(precision: str, device: th.device) -> None:
+    """Refuse an unknown training precision before any work, and warn where bfloat16 would be emulated.
+
+    :param precision: ``"float32"`` or ``"bfloat16"``
+    :param device: the training device
+    :raises ValueError: for another precision
+    """
+    if precision not in PRECISIONS:
+        raise ValueError(f"Unknown precision {precision!r}: use one of {', '.join(PRECISIONS)}.")
+    if precision == "bfloat16" and not native_bfloat16(device):
+        warnings.warn(
+            f"precision='bfloat16' on {device}, which has no bfloat16 matmul in hardware (a CPU needs AMX or "
+            "AVX-512 BF16, a GPU compute capability 8.0): it is emulated and usually slower than float32; use "
+            "precision='float32'.",
+            UserWarning,
+            stacklevel=3,
+        )
 
 
 class GradientStepProgressBar(BaseCallback):

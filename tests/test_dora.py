@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import warnings
 from pathlib import Path
 
 import gymnasium as gym
@@ -21,7 +22,7 @@ from sb3_dora.data import MultiTaskDataset
 from sb3_dora.data.collect import TransitionRecorder, record_rollouts
 from sb3_dora.data.storage import TaskDataset, build_meta
 from sb3_dora.diagnostics import linear_probe_r2
-from sb3_dora.dora.dora import PRECISIONS
+from sb3_dora.offline import PRECISIONS
 
 ENV_ID = "DoraPendulumGravity-v0"
 
@@ -333,6 +334,23 @@ def test_bfloat16_changes_the_matmuls_only(random_collected: Path) -> None:
     th.testing.assert_close(z["bfloat16"], z["float32"], atol=0.05, rtol=0.05)
     with pytest.raises(ValueError, match="Unknown precision 'float16'"):
         DORA(dataset=random_collected, precision="float16")
+
+
+def test_bfloat16_on_a_cpu_without_a_bfloat16_matmul_is_warned_of(
+    random_collected: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    for probe in ("_is_amx_tile_supported", "_is_avx512_bf16_supported"):
+        monkeypatch.setattr(th.cpu, probe, lambda: False)
+    with pytest.warns(UserWarning, match="emulated.*use precision='float32'"):
+        DORA(dataset=random_collected, **TINY_DORA, precision="bfloat16")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        DORA(dataset=random_collected, **TINY_DORA, precision="float32")  # float32: nothing to warn of
+        monkeypatch.setattr(th.cpu, "_is_avx512_bf16_supported", lambda: True)  # AVX-512 BF16 without AMX
+        DORA(dataset=random_collected, **TINY_DORA, precision="bfloat16")
+        monkeypatch.delattr(th.cpu, "_is_avx512_bf16_supported")  # a torch that cannot tell: no warning
+        monkeypatch.setattr(th.cpu, "_is_amx_tile_supported", lambda: False)
+        DORA(dataset=random_collected, **TINY_DORA, precision="bfloat16")
 
 
 def test_compiled_critics_train_as_the_eager_ones(random_collected: Path) -> None:

@@ -141,6 +141,15 @@ def test_prompt_dt_trains_in_bfloat16_and_saves_float32(tmp_path: Path) -> None:
     assert np.isfinite(loaded.predict(np.zeros(2, dtype=np.float32))[0]).all()
 
 
+def test_prompt_dt_checks_its_precision_as_dora_does(monkeypatch: pytest.MonkeyPatch) -> None:
+    with pytest.raises(ValueError, match="Unknown precision 'float16'"):
+        PromptDT(dataset=two_tasks(), **{**SMALL, "precision": "float16"})
+    for probe in ("_is_amx_tile_supported", "_is_avx512_bf16_supported"):
+        monkeypatch.setattr(th.cpu, probe, lambda: False)
+    with pytest.warns(UserWarning, match="use precision='float32'"):
+        PromptDT(dataset=two_tasks(), **{**SMALL, "precision": "bfloat16"})
+
+
 def test_sb3_evaluate_policy_drives_prompt_dt(random_collected: Path) -> None:
     import gymnasium as gym
     from stable_baselines3.common.evaluation import evaluate_policy

@@ -33,14 +33,12 @@ from sb3_dora.dora.policies import DoraPolicy, DoraState
 from sb3_dora.encoders.base import resolve_encoder_class
 from sb3_dora.encoders.dora import DoraEncoder
 from sb3_dora.learners import Batch, make_learner
-from sb3_dora.offline import OfflineAlgorithm
+from sb3_dora.offline import OfflineAlgorithm, check_precision
 
 SelfDORA = TypeVar("SelfDORA", bound="DORA")
 
 #: Transitions labelled with z per batched encoder pass (bounded memory for large datasets).
 LABEL_CHUNK = 8192
-#: Training precisions (``DORA(precision=...)``).
-PRECISIONS = ("float32", "bfloat16")
 #: The DORA authors' encoder buffer holds this many transitions before the first encoder step.
 AUTHORS_BUFFER_START = 20_000
 
@@ -97,6 +95,8 @@ class DORA(OfflineAlgorithm):
         (``torch.autocast``): the matmul-heavy forward passes (and so their backward passes) in bfloat16; the
         master weights, optimizer states, losses, logsumexp, log-probabilities, task means and targets in
         float32. Prediction and the labelling of the data always run in float32, and a saved model is float32.
+        bfloat16 on a device without a bfloat16 matmul in hardware (a CPU without AMX or AVX-512 BF16, a GPU
+        below compute capability 8.0) is emulated and slower: a ``UserWarning`` says so.
     :param torch_compile: ``torch.compile`` the critics' forward passes in the CQL stage, where it spends most of
         its time (fused elementwise kernels around the matmuls; compiling costs tens of seconds at the first
         steps, see benchmarks/RESULTS.md for when it pays). Prediction is never compiled.
@@ -195,8 +195,7 @@ class DORA(OfflineAlgorithm):
         self.learner = learner
         self.learner_kwargs = dict(learner_kwargs or {})
         self._learner = make_learner(self.learner, self.learner_kwargs)  # bad names fail here, before any work
-        if precision not in PRECISIONS:
-            raise ValueError(f"Unknown precision {precision!r}: use one of {', '.join(PRECISIONS)}.")
+        check_precision(precision, self.device)
         self.precision = precision
         self.torch_compile = bool(torch_compile)
         self._compiled_critics: tuple[Any, Any] | None = None

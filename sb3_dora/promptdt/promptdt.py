@@ -38,7 +38,7 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback
 import nonstationary_envs
 from sb3_dora.checkpoint import CHECKPOINT_EVERY_MINUTES, CHECKPOINT_EVERY_STEPS
 from sb3_dora.data.dataset import MultiTaskDataset
-from sb3_dora.offline import OfflineAlgorithm
+from sb3_dora.offline import OfflineAlgorithm, check_precision
 from sb3_dora.promptdt.policies import PromptDTPolicy, PromptDTState, Steps
 
 SelfPromptDT = TypeVar("SelfPromptDT", bound="PromptDT")
@@ -100,7 +100,8 @@ class PromptDT(OfflineAlgorithm):
     :param target_return: the return-to-go an online episode starts with (None: the data's best episode return)
     :param reward_lr: Adam learning rate of the reward model
     :param reward_batch_size: transitions per reward-model step
-    :param precision: ``"float32"`` or ``"bfloat16"`` (mixed precision of the forward passes)
+    :param precision: ``"float32"`` or ``"bfloat16"`` (mixed precision of the forward passes; warned of where the
+        device has no bfloat16 matmul in hardware, as DORA's)
     :param checkpoint_every_steps: with ``learn(checkpoint_path=...)``, steps between two checkpoints
     :param checkpoint_every_minutes: with ``learn(checkpoint_path=...)``, minutes between two checkpoints
     :param policy_kwargs: sizes of the model (``hidden``, ``n_layers``, ``n_heads``, ``inner``, ``dropout``,
@@ -156,10 +157,7 @@ class PromptDT(OfflineAlgorithm):
             seed=seed,
             supported_action_spaces=(spaces.Box,),
         )
-        from sb3_dora.dora.dora import PRECISIONS
-
-        if precision not in PRECISIONS:
-            raise ValueError(f"Unknown precision {precision!r}: use one of {', '.join(PRECISIONS)}.")
+        check_precision(precision, self.device)
         self.context_len, self.prompt_len = int(context_len), int(prompt_len)
         self.history_len = self.prompt_len  # what the pipeline's evaluation asks of every method
         self.n_prompt_trajectories = int(n_prompt_trajectories)
