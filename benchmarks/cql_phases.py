@@ -118,8 +118,7 @@ def main() -> None:
         th.set_num_threads(args.threads)
     print(
         f"torch {th.__version__}, device {args.device}, threads {th.get_num_threads()}, median ms per update over "
-        f"{args.rounds} blocks "
-        f"of {args.steps} updates"
+        f"{args.rounds} blocks of {args.steps} updates"
     )
     device = th.device(args.device)
     sync = th.cuda.synchronize if device.type == "cuda" else (lambda: None)
