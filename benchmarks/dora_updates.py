@@ -1,13 +1,14 @@
 """Encoder and CQL updates per second, and the CQL update's achieved GFLOP/s against a plain matmul peak.
 
-Runs on synthetic offline data with the Cheetah dimensions (obs 17, action 6, 10 tasks), for the paper's network
-sizes and for a small CPU preset, on the chosen device. The FLOPs of one CQL update (forward and backward of
+Runs on synthetic offline data with the Cheetah dimensions (obs 17, action 6, 10 tasks), at the paper's sizes and
+at those of the pipeline's ``cpu`` and ``quickstart`` presets (read from ``zoo_configs/dora.yml``), on the chosen
+device. The FLOPs of one CQL update (forward and backward of
 every network) are counted by ``torch.utils.flop_counter``; the peak is a large float32 matmul timed in the
 same run. A second table gives the encoder updates per second of every method of ``zoo_configs/dora.yml``'s
 registry that has an encoder (batch 256, H = 8; CORRO's CVAE fitted for one epoch first, not timed).
 
     python benchmarks/dora_updates.py [--device cpu] [--seconds 10] [--precisions float32,bfloat16] [--compile]
-        [--threads N] [--repeats 3] [--presets paper,cpu] [--main-only]
+        [--threads N] [--repeats 3] [--presets paper,cpu,quickstart] [--main-only]
 
 The fused critic's matmuls alone, at the CQL step's own shapes, give the ceiling of its largest part. Each
 precision's rates are set against that precision's matmul peak, measured in the same run, right after the
@@ -32,13 +33,30 @@ import torch as th
 from torch.utils.flop_counter import FlopCounterMode
 
 from sb3_dora import DORA, PromptDT
+from sb3_dora.config import default_config_path, load_hyperparams
 from sb3_dora.data import MultiTaskDataset
 from sb3_dora.data.storage import TaskDataset, build_meta
-from sb3_dora.pipeline import load_methods, merge
+from sb3_dora.pipeline import load_methods, load_presets, merge
 
+
+def preset_sizes(name: str) -> dict:
+    """The update's sizes in ``sb3-dora run --preset NAME`` (``zoo_configs/dora.yml``): the env's settings with
+    the preset's ``dora`` entries over them, as the pipeline merges them.
+
+    :return: ``batch_size``, ``encoder_batch_size``, ``cql_n_actions`` and ``policy_kwargs.net_arch``
+    """
+    preset = load_presets()[name]
+    dora = merge(load_hyperparams(preset["env"], default_config_path("dora")), preset.get("dora") or {})
+    sizes = {key: dora[key] for key in ("batch_size", "encoder_batch_size", "cql_n_actions")}
+    return {**sizes, "policy_kwargs": dict(net_arch=dora["policy_kwargs"]["net_arch"])}
+
+
+#: The sizes of the timed updates: the paper's (``dora.yml``'s env settings), and those of the pipeline's
+#: ``cpu`` and ``quickstart`` presets.
 PRESETS = {
     "paper": dict(batch_size=256, encoder_batch_size=256, cql_n_actions=10, policy_kwargs=dict(net_arch=[256] * 3)),
-    "cpu": dict(batch_size=128, encoder_batch_size=128, cql_n_actions=4, policy_kwargs=dict(net_arch=[64, 64])),
+    "cpu": preset_sizes("cpu"),
+    "quickstart": preset_sizes("quickstart"),
 }
 
 
@@ -259,7 +277,7 @@ def main() -> None:
         "precision's matmul peak measured right after it"
     )
     print(
-        f"{'preset':<7} {'precision':<9} {'compile':>7} {'encoder upd/s':>13} {'CQL upd/s':>10} {'CQL GFLOP/upd':>14}"
+        f"{'preset':<10} {'precision':<9} {'compile':>7} {'encoder upd/s':>13} {'CQL upd/s':>10} {'CQL GFLOP/upd':>14}"
         f" {'CQL GFLOP/s':>12} {'row peak':>9} {'of peak':>8} {'compile s':>9}"
     )
     for name in presets:
@@ -275,7 +293,7 @@ def main() -> None:
                 row.measure(args.seconds, dtypes[row.precision])
         for row in rows:
             print(
-                f"{name:<7} {row.precision:<9} {'yes' if row.compiled else 'no':>7} {row.median('encoder'):>13.0f} "
+                f"{name:<10} {row.precision:<9} {'yes' if row.compiled else 'no':>7} {row.median('encoder'):>13.0f} "
                 f"{row.median('cql'):>10.1f} {row.flops / 1e9:>14.3f} {row.median('achieved'):>12.1f} "
                 f"{row.median('peak'):>9.1f} {row.median('fraction'):>8.0%} "
                 f"{row.warm_up if row.compiled else float('nan'):>9.1f}"
@@ -289,7 +307,7 @@ def main() -> None:
                 for part in ("cql", "encoder")
             }
             print(
-                f"{name:<7} bfloat16 / float32, the median of the repeats' ratios: CQL {ratios['cql']:.2f}x, "
+                f"{name:<10} bfloat16 / float32, the median of the repeats' ratios: CQL {ratios['cql']:.2f}x, "
                 f"encoder {ratios['encoder']:.2f}x"
             )
     if args.main_only:
