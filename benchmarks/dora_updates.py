@@ -36,6 +36,7 @@ from sb3_dora import DORA, PromptDT
 from sb3_dora.config import default_config_path, load_hyperparams
 from sb3_dora.data import MultiTaskDataset
 from sb3_dora.data.storage import TaskDataset, build_meta
+from sb3_dora.offline import upload
 from sb3_dora.pipeline import load_methods, load_presets, merge
 
 
@@ -129,9 +130,7 @@ def critic_matmul_ceiling(
 def encoder_step(model: DORA, data: MultiTaskDataset, device: th.device) -> None:
     """One encoder update, as ``DORA.train_encoder`` runs it."""
     windows, task_ids = data.sample_windows(model.encoder_batch_size, model._rng)
-    loss, _ = model.policy.context_encoder.representation_loss(
-        th.as_tensor(windows, device=device), th.as_tensor(task_ids, device=device)
-    )
+    loss, _ = model.policy.context_encoder.representation_loss(upload(windows, device), upload(task_ids, device))
     model.encoder_optimizer.zero_grad(set_to_none=True)
     loss.backward()
     model.encoder_optimizer.step()

@@ -27,6 +27,25 @@ from sb3_dora.checkpoint import Checkpointer
 
 SelfOffline = TypeVar("SelfOffline", bound="OfflineAlgorithm")
 
+
+def upload(array: Any, device: th.device, dtype: th.dtype | None = None) -> th.Tensor:
+    """A training step's host data (a numpy array) as a tensor on ``device``, without waiting for the device.
+
+    A plain copy from pageable host memory to a GPU synchronises the stream, so every step would wait for the
+    previous step's kernels before queueing its own. On a GPU the copy goes through pinned memory and does not
+    block; PyTorch keeps the pinned buffer until the copy is done. On a CPU the tensor shares the array's memory,
+    as ``torch.as_tensor`` does.
+
+    :param array: the host data
+    :param device: where it goes
+    :param dtype: its dtype there (default: the array's)
+    """
+    tensor = th.as_tensor(array, dtype=dtype)
+    if device.type != "cuda":
+        return tensor.to(device)
+    return tensor.pin_memory().to(device, non_blocking=True)
+
+
 #: Training precisions (``precision=...`` of DORA and Prompt-DT).
 PRECISIONS = ("float32", "bfloat16")
 

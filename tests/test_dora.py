@@ -15,6 +15,7 @@ from stable_baselines3.common.callbacks import EvalCallback
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.logger import configure
 from stable_baselines3.common.vec_env import DummyVecEnv
+from torch.utils._python_dispatch import TorchDispatchMode
 
 import nonstationary_envs
 from sb3_dora import DORA, ContextEncoder, DoraEncoder
@@ -22,7 +23,7 @@ from sb3_dora.data import MultiTaskDataset
 from sb3_dora.data.collect import TransitionRecorder, record_rollouts
 from sb3_dora.data.storage import TaskDataset, build_meta
 from sb3_dora.diagnostics import linear_probe_r2
-from sb3_dora.offline import PRECISIONS
+from sb3_dora.offline import PRECISIONS, upload
 
 ENV_ID = "DoraPendulumGravity-v0"
 
@@ -351,6 +352,51 @@ def test_bfloat16_on_a_cpu_without_a_bfloat16_matmul_is_warned_of(
         monkeypatch.delattr(th.cpu, "_is_avx512_bf16_supported")  # a torch that cannot tell: no warning
         monkeypatch.setattr(th.cpu, "_is_amx_tile_supported", lambda: False)
         DORA(dataset=random_collected, **TINY_DORA, precision="bfloat16")
+
+
+class _DataDependentOps(TorchDispatchMode):
+    """Records the operations whose output size or value must be read back from the device (on a GPU: a wait)."""
+
+    NAMES = {"nonzero", "bincount", "_local_scalar_dense", "masked_select", "unique_dim", "_unique2", "item"}
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.seen: list[str] = []
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        name = func._schema.name.split("::")[-1]
+        if name in self.NAMES:
+            self.seen.append(name)
+        return func(*args, **(kwargs or {}))
+
+
+@pytest.mark.parametrize("precision", PRECISIONS)
+def test_encoder_and_cql_steps_never_read_back_from_the_device(random_collected: Path, precision: str) -> None:
+    model = DORA(dataset=random_collected, **{**TINY_DORA, "encoder_steps": 2}, precision=precision)
+    model.learn(2)  # both stages once, the task means seeded, the data labelled
+    encoder = model.policy.context_encoder
+    encoder.train(True)
+    encoder.requires_grad_(True)
+    windows, task_ids = model.dataset.sample_windows(model.encoder_batch_size, model._rng)
+    spy = _DataDependentOps()
+    with spy:
+        with model._autocast():
+            loss, _ = encoder.representation_loss(upload(windows, model.device), upload(task_ids, model.device))
+        loss.backward()
+        model.encoder_optimizer.step()
+        model._offline_step(model._labels)
+    assert spy.seen == []
+    # the reference the spy must catch: the moving averages' old form
+    with spy:
+        th.nonzero(th.ones(3) > 0)
+    assert spy.seen == ["nonzero"]
+
+
+def test_upload_keeps_values_and_dtype_on_a_cpu() -> None:
+    array = np.arange(6, dtype=np.int64).reshape(2, 3)
+    tensor = upload(array, th.device("cpu"))
+    assert tensor.dtype == th.int64 and tensor.tolist() == [[0, 1, 2], [3, 4, 5]]
+    assert upload(array, th.device("cpu"), dtype=th.float32).dtype == th.float32
 
 
 def test_compiled_critics_train_as_the_eager_ones(random_collected: Path) -> None:

@@ -33,7 +33,7 @@ from sb3_dora.dora.policies import DoraPolicy, DoraState
 from sb3_dora.encoders.base import resolve_encoder_class
 from sb3_dora.encoders.dora import DoraEncoder
 from sb3_dora.learners import Batch, make_learner
-from sb3_dora.offline import OfflineAlgorithm, check_precision
+from sb3_dora.offline import OfflineAlgorithm, check_precision, upload
 
 SelfDORA = TypeVar("SelfDORA", bound="DORA")
 
@@ -412,9 +412,7 @@ class DORA(OfflineAlgorithm):
             buffer_size = AUTHORS_BUFFER_START + step if self.authors_growing_buffer else None
             windows, task_ids = dataset.sample_windows(self.encoder_batch_size, self._rng, buffer_size=buffer_size)
             with self._autocast():  # the encoders return z in float32: their losses are float32
-                loss, logs = encoder.representation_loss(
-                    th.as_tensor(windows, device=self.device), th.as_tensor(task_ids, device=self.device)
-                )
+                loss, logs = encoder.representation_loss(upload(windows, self.device), upload(task_ids, self.device))
             self.encoder_optimizer.zero_grad(set_to_none=True)
             loss.backward()
             if self.encoder_max_grad_norm is not None:
@@ -508,7 +506,7 @@ class DORA(OfflineAlgorithm):
     def _sample_batch(self, labels: dict[str, th.Tensor], n: int | None = None) -> Batch:
         """``n`` (default ``batch_size``) labelled transitions drawn uniformly from all tasks' data."""
         size = self.batch_size if n is None else n
-        idx = th.as_tensor(self._rng.integers(len(self.dataset), size=size), device=self.device)
+        idx = upload(self._rng.integers(len(self.dataset), size=size), self.device)
         obs, next_obs = labels["observations"][idx], labels["next_observations"][idx]
         actor_in = th.cat([obs, labels["z"][idx]], dim=-1)  # [s, z]
         next_actor_in = th.cat([next_obs, labels["z_next"][idx]], dim=-1)  # [s', z']

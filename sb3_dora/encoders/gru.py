@@ -97,12 +97,23 @@ class GruWindowEncoder(ContextEncoder):
         """``zbar_j <- rate * mean_batch(z_j) + (1 - rate) * zbar_j`` for the tasks in the batch (detached); a task
         seen for the first time takes its batch mean; absent tasks keep theirs.
 
+        Computed for every task and kept where the task is in the batch, in place: no operation whose output size
+        depends on the data (``nonzero``, ``bincount``), so on a GPU the encoder step never waits for the device.
+        The present tasks' values are :meth:`batch_task_means`' arithmetic, element for element.
+
         :param z: ``(batch, latent_dim)``
         :param task_ids: ``(batch,)``
         :param rate: the moving average's rate (DORA's ``lambda``; ``1 - tau`` in ESCP's notation)
         """
         with th.no_grad():
-            present, means = self.batch_task_means(z.detach().to(self.task_means.dtype), task_ids)
-            rates = th.where(self.task_seen[present], rate, 1.0)[:, None]
-            self.task_means[present] = rates * means + (1 - rates) * self.task_means[present]
-            self.task_seen[present] = True
+            z = z.detach().to(self.task_means.dtype)
+            sums = th.zeros_like(self.task_means).index_add_(0, task_ids, z)
+            counts = th.zeros(self.n_tasks, device=z.device, dtype=z.dtype).index_add_(
+                0, task_ids, th.ones_like(task_ids, dtype=z.dtype)
+            )
+            present = counts > 0
+            means = sums / counts.clamp(min=1)[:, None]
+            rates = th.where(self.task_seen, rate, 1.0)[:, None]
+            updated = rates * means + (1 - rates) * self.task_means
+            self.task_means.copy_(th.where(present[:, None], updated, self.task_means))
+            self.task_seen |= present

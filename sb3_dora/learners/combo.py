@@ -33,6 +33,7 @@ from sb3_dora.learners.base import Batch, OfflineLearner, actor_and_entropy_step
 from sb3_dora.learners.cql import data_and_sampled_q, deterministic_target, sampled_actions, soft_maximum
 from sb3_dora.learners.dynamics import GaussianEnsemble
 from sb3_dora.learners.termination import termination_fn
+from sb3_dora.offline import upload
 
 if TYPE_CHECKING:
     from sb3_dora.dora.dora import DORA
@@ -157,7 +158,7 @@ class COMBO(OfflineLearner):
 
         :return: the transitions added
         """
-        idx = th.as_tensor(model._rng.integers(len(model.dataset), size=self.rollout_batch_size), device=model.device)
+        idx = upload(model._rng.integers(len(model.dataset), size=self.rollout_batch_size), model.device)
         obs, z = labels["observations"][idx].float(), labels["z"][idx]
         critic_z = model._critic_context(labels, idx, "z")
         added = 0
@@ -176,7 +177,7 @@ class COMBO(OfflineLearner):
         return added
 
     def _model_batch(self, model: DORA, n: int) -> Batch:
-        idx = th.as_tensor(model._rng.integers(self._buffer_size, size=n), device=model.device)
+        idx = upload(model._rng.integers(self._buffer_size, size=n), model.device)
         rows = {key: value[idx] for key, value in self._buffer.items()}
         return Batch(
             actor_in=th.cat([rows["observations"], rows["z"]], dim=-1),

@@ -38,7 +38,7 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback
 import nonstationary_envs
 from sb3_dora.checkpoint import CHECKPOINT_EVERY_MINUTES, CHECKPOINT_EVERY_STEPS
 from sb3_dora.data.dataset import MultiTaskDataset
-from sb3_dora.offline import OfflineAlgorithm, check_precision
+from sb3_dora.offline import OfflineAlgorithm, check_precision, upload
 from sb3_dora.promptdt.policies import PromptDTPolicy, PromptDTState, Steps
 
 SelfPromptDT = TypeVar("SelfPromptDT", bound="PromptDT")
@@ -252,7 +252,7 @@ class PromptDT(OfflineAlgorithm):
                 "mask": real,
             }
             parts["states"] = np.where(real[..., None], parts["states"], 0.0).astype(np.float32)
-            return Steps({k: th.as_tensor(v, device=self.device) for k, v in parts.items()})
+            return Steps({k: upload(v, self.device) for k, v in parts.items()})
 
         sequence = steps(seq_eps, seq_ends, self.context_len)
         return steps(prompt_eps, prompt_ends, self.prompt_len), sequence, sequence["actions"]
@@ -274,7 +274,7 @@ class PromptDT(OfflineAlgorithm):
         t = self._rng.integers(len(self.dataset), size=self.reward_batch_size)
         data = self.dataset
         batch = [
-            th.as_tensor(x, device=self.device)
+            upload(x, self.device)
             for x in (
                 data.observations[t],
                 self.policy.scale_action(data.actions[t]).astype(np.float32),
@@ -282,9 +282,7 @@ class PromptDT(OfflineAlgorithm):
             )
         ]
         with self._autocast():
-            reward_loss = (
-                (self.policy.reward(*batch) - th.as_tensor(data.rewards[t], device=self.device)).square().mean()
-            )
+            reward_loss = (self.policy.reward(*batch) - upload(data.rewards[t], self.device)).square().mean()
         self.reward_optimizer.zero_grad(set_to_none=True)
         reward_loss.backward()
         self.reward_optimizer.step()
