@@ -26,7 +26,7 @@ from collections import defaultdict
 from collections.abc import Callable
 
 import torch as th
-from dora_updates import PRESETS, synthetic_dataset
+from dora_updates import PRESETS, parse_names, synthetic_dataset
 
 import sb3_dora.learners.base as base
 import sb3_dora.learners.cql as cql
@@ -106,14 +106,8 @@ def main() -> None:
     parser.add_argument("--presets", default="paper", help=f"comma-separated, of: {', '.join(PRESETS)}")
     parser.add_argument("--precisions", default="float32,bfloat16", help="comma-separated: float32, bfloat16")
     args = parser.parse_args()
-    presets = [name.strip() for name in args.presets.split(",") if name.strip()]
-    precisions = [name.strip() for name in args.precisions.split(",") if name.strip()]
-    for name in presets:
-        if name not in PRESETS:
-            parser.error(f"unknown preset {name!r}: use one of {', '.join(PRESETS)}")
-    for name in precisions:
-        if name not in ("float32", "bfloat16"):
-            parser.error(f"unknown precision {name!r}: use float32 or bfloat16")
+    presets = parse_names(parser, args.presets, PRESETS)
+    precisions = parse_names(parser, args.precisions, {"float32": th.float32, "bfloat16": th.bfloat16})
     if args.threads is not None:
         th.set_num_threads(args.threads)
     print(

@@ -236,7 +236,7 @@ class Row:
         return statistics.median(getattr(self, name))
 
 
-def _names(parser: argparse.ArgumentParser, text: str, known: dict) -> list[str]:
+def parse_names(parser: argparse.ArgumentParser, text: str, known: dict) -> list[str]:
     """:return: the comma-separated names of ``text``, each one of ``known`` (else the parser's error)."""
     names = [name.strip() for name in text.split(",") if name.strip()]
     for name in names:
@@ -259,7 +259,7 @@ def main() -> None:
     )
     args = parser.parse_args()
     dtypes = {"float32": th.float32, "bfloat16": th.bfloat16}
-    presets, precisions = _names(parser, args.presets, PRESETS), _names(parser, args.precisions, dtypes)
+    presets, precisions = parse_names(parser, args.presets, PRESETS), parse_names(parser, args.precisions, dtypes)
     # The FLOP counter's global module hooks make torch.compile warn that they fire twice; they count once.
     warnings.filterwarnings("ignore", message=r"Using `torch.compile\(module\)` when there are global hooks")
     if args.threads is not None:

@@ -19,10 +19,10 @@ from __future__ import annotations
 
 import argparse
 import statistics
-import time
 from typing import Any
 
 import torch as th
+from critic_kernels import per_call_ms
 from torch import nn
 from torch.nn import functional as F
 
@@ -153,11 +153,7 @@ def main() -> None:
     times: dict[str, list[float]] = {name: [] for name in variants}
     for _ in range(args.rounds):
         for name, step in variants.items():
-            step()
-            start = time.perf_counter()
-            for _ in range(5):
-                step()
-            times[name].append((time.perf_counter() - start) / 5 * 1e3)
+            times[name].append(per_call_ms(step, 5))
     print(f"torch {th.__version__}, threads {th.get_num_threads()}, ms per update (token layer and GRU)")
     base = times["nn.GRU, float32"]
     for name, values in times.items():

@@ -80,8 +80,8 @@ def _relu_(x: th.Tensor) -> th.Tensor:
 
 def _relu_backward_(grad: th.Tensor, output: th.Tensor) -> th.Tensor:
     """``relu``'s backward from its output, as autograd's ``threshold_backward``, written in place into ``grad``
-    (which the caller owns): the pass then writes back the lines it has just read instead of fresh memory, about
-    twice as fast on a CPU at the CQL step's 8 MB activations (``benchmarks/critic_kernels.py``). On a CPU it runs
+    (which the caller owns): the pass then writes back the lines it has just read instead of fresh memory, 1.2-1.7x
+    as fast on a CPU at the CQL step's 8 MB activations (``benchmarks/critic_kernels.py``). On a CPU it runs
     on the integer views of the same bits (``output`` is ``+0.0`` or positive, so ``output <= 0`` is the
     integer's), faster than the bfloat16 kernel, which converts every element to float32 and back.
 
