@@ -13,6 +13,7 @@ import os
 import time
 import warnings
 from collections.abc import Callable, Iterable
+from contextlib import AbstractContextManager, nullcontext
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -73,10 +74,16 @@ def check_precision(precision: str, device: th.device) -> None:
 
     :param precision: ``"float32"`` or ``"bfloat16"``
     :param device: the training device
-    :raises ValueError: for another precision
+    :raises ValueError: for another precision, or bfloat16 on a device type that ``torch.autocast`` does not
+        support
     """
     if precision not in PRECISIONS:
         raise ValueError(f"Unknown precision {precision!r}: use one of {', '.join(PRECISIONS)}.")
+    if precision == "bfloat16" and not th.amp.is_autocast_available(device.type):
+        raise ValueError(
+            f"precision='bfloat16' needs torch.autocast, which has no {device.type!r} devices: use "
+            "precision='float32' there, or train on a CPU or a GPU."
+        )
     if precision == "bfloat16" and not native_bfloat16(device):
         warnings.warn(
             f"precision='bfloat16' on {device}, which has no bfloat16 matmul in hardware (a CPU needs AMX or "
@@ -157,8 +164,12 @@ class OfflineAlgorithm(BaseAlgorithm):
             self._logger = configure_logger(self.verbose, self.tensorboard_log, tb_log_name, reset_num_timesteps)
         return total_timesteps, self._init_callback(callback, progress_bar)
 
-    def _autocast(self) -> th.autocast:
-        """Mixed precision of the forward passes: bfloat16 matmuls with ``precision="bfloat16"``, else a no-op."""
+    def _autocast(self) -> AbstractContextManager:
+        """Mixed precision of the forward passes: bfloat16 matmuls with ``precision="bfloat16"``, else float32 (an
+        autocast region opened by the caller is switched off; a device type without autocast has nothing to
+        switch off)."""
+        if self.precision != "bfloat16" and not th.amp.is_autocast_available(self.device.type):
+            return nullcontext()
         return th.autocast(self.device.type, dtype=th.bfloat16, enabled=self.precision == "bfloat16")
 
     def _checkpointer(

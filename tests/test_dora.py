@@ -392,6 +392,32 @@ def test_encoder_and_cql_steps_never_read_back_from_the_device(random_collected:
     assert spy.seen == ["nonzero"]
 
 
+@pytest.mark.parametrize("learner", ["cql", "edac"])
+def test_the_training_steps_keep_every_tensor_on_the_models_device(random_collected: Path, learner: str) -> None:
+    # CI has no GPU. The meta device stands in for one: like a GPU's, its tensors refuse to meet a CPU tensor
+    # (other than a 0-d scalar) in one operation, so a tensor made on the CPU by mistake fails here as on CUDA.
+    # It holds no data, so only the steps without data-dependent operations can run on it: DORA's encoder
+    # losses, CQL and EDAC (not ESCP's, FOCAL's or CORRO's task selections, nor COMBO's rollouts).
+    model = DORA(dataset=random_collected, **{**TINY_DORA, "device": "meta", "encoder_steps": 0}, learner=learner)
+    assert {p.device.type for p in model.policy.parameters()} == {"meta"}
+    encoder = model.policy.context_encoder
+    encoder.train(True)
+    encoder.setup_tasks(model.dataset.n_tasks)
+    windows, task_ids = model.dataset.sample_windows(model.encoder_batch_size, model._rng)
+    with model._autocast():
+        loss, logs = encoder.representation_loss(upload(windows, model.device), upload(task_ids, model.device))
+    loss.backward()
+    model.encoder_optimizer.step()
+    assert {t.device.type for t in [loss, *logs.values(), encoder.task_means]} == {"meta"}
+    encoder.train(False)
+    encoder.requires_grad_(False)
+    model.encoder_trained = True
+    logs = model._offline_step(model._label_transitions())
+    assert {"critic_loss", "actor_loss"} <= set(logs) and {t.device.type for t in logs.values()} == {"meta"}
+    with pytest.raises(ValueError, match="needs torch\\.autocast, which has no 'meta' devices"):
+        DORA(dataset=random_collected, **{**TINY_DORA, "device": "meta"}, precision="bfloat16")
+
+
 def test_upload_keeps_values_and_dtype_on_a_cpu() -> None:
     array = np.arange(6, dtype=np.int64).reshape(2, 3)
     tensor = upload(array, th.device("cpu"))

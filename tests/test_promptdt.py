@@ -150,6 +150,14 @@ def test_prompt_dt_checks_its_precision_as_dora_does(monkeypatch: pytest.MonkeyP
         PromptDT(dataset=two_tasks(), **{**SMALL, "precision": "bfloat16"})
 
 
+def test_a_prompt_dt_step_keeps_every_tensor_on_the_models_device() -> None:
+    # The meta device stands in for a GPU, as in test_dora.py: a tensor made on the CPU by mistake fails here.
+    model = PromptDT(dataset=two_tasks(), **{**SMALL, "device": "meta"})
+    assert {p.device.type for p in model.policy.parameters()} == {"meta"}
+    logs = model._train_step()
+    assert set(logs) == {"action_loss", "reward_loss"} and {t.device.type for t in logs.values()} == {"meta"}
+
+
 def test_sb3_evaluate_policy_drives_prompt_dt(random_collected: Path) -> None:
     import gymnasium as gym
     from stable_baselines3.common.evaluation import evaluate_policy

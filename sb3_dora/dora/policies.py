@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from contextlib import nullcontext
 from functools import partial
 from itertools import pairwise
 from typing import Any
@@ -173,11 +174,13 @@ class EnsembleCritic(nn.Module):
             q = self.net(x)
         else:
             device = x.device.type
-            dtype = th.get_autocast_dtype(device) if th.is_autocast_enabled(device) else x.dtype
+            autocast = th.amp.is_autocast_available(device) and th.is_autocast_enabled(device)
+            dtype = th.get_autocast_dtype(device) if autocast else x.dtype
             params = [
                 p.to(dtype) for layer in self.net if isinstance(layer, EnsembleLinear) for p in layer.parameters()
             ]
-            with th.autocast(device, enabled=False):  # cast above, as autocast casts a baddbmm's arguments
+            # cast above, as autocast casts a baddbmm's arguments
+            with th.autocast(device, enabled=False) if autocast else nullcontext():
                 q = _EnsembleReLUNetwork.apply(x.to(dtype), *params)
         # float32 out whatever the precision of the matmuls (autocast): the losses are computed in float32
         return q.squeeze(-1).float()
