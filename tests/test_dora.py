@@ -370,9 +370,28 @@ class _DataDependentOps(TorchDispatchMode):
         return func(*args, **(kwargs or {}))
 
 
+#: The encoders whose steps have no data-dependent operation (CORRO's choice of queries has one), as
+#: ``(latent_dim, policy_kwargs)``.
+SYNC_FREE_ENCODERS = {
+    "dora": (2, {}),
+    "dora-authors": (2, dict(context_encoder_kwargs=dict(authors_distortion=True, authors_debias=True))),
+    "escp": (2, dict(context_encoder_class="EscpEncoder")),
+    "focal": (6, dict(context_encoder_class="FocalEncoder", context_encoder_kwargs=dict(net_arch=[16]))),
+}
+
+
+def _sync_free_dora(dataset: Path, encoder: str, **kwargs) -> DORA:
+    latent_dim, policy_kwargs = SYNC_FREE_ENCODERS[encoder]
+    kwargs = {**TINY_DORA, "latent_dim": latent_dim, **kwargs}
+    return DORA(dataset=dataset, **{**kwargs, "policy_kwargs": {**kwargs["policy_kwargs"], **policy_kwargs}})
+
+
+@pytest.mark.parametrize("encoder", sorted(SYNC_FREE_ENCODERS))
 @pytest.mark.parametrize("precision", PRECISIONS)
-def test_encoder_and_cql_steps_never_read_back_from_the_device(random_collected: Path, precision: str) -> None:
-    model = DORA(dataset=random_collected, **{**TINY_DORA, "encoder_steps": 2}, precision=precision)
+def test_encoder_and_cql_steps_never_read_back_from_the_device(
+    random_collected: Path, precision: str, encoder: str
+) -> None:
+    model = _sync_free_dora(random_collected, encoder, encoder_steps=2, precision=precision)
     model.learn(2)  # both stages once, the task means seeded, the data labelled
     encoder = model.policy.context_encoder
     encoder.train(True)
@@ -392,13 +411,17 @@ def test_encoder_and_cql_steps_never_read_back_from_the_device(random_collected:
     assert spy.seen == ["nonzero"]
 
 
-@pytest.mark.parametrize("learner", ["cql", "edac"])
-def test_the_training_steps_keep_every_tensor_on_the_models_device(random_collected: Path, learner: str) -> None:
+@pytest.mark.parametrize(
+    ("encoder", "learner"), [*((name, "cql") for name in sorted(SYNC_FREE_ENCODERS)), ("dora", "edac")]
+)
+def test_the_training_steps_keep_every_tensor_on_the_models_device(
+    random_collected: Path, encoder: str, learner: str
+) -> None:
     # CI has no GPU. The meta device stands in for one: like a GPU's, its tensors refuse to meet a CPU tensor
     # (other than a 0-d scalar) in one operation, so a tensor made on the CPU by mistake fails here as on CUDA.
-    # It holds no data, so only the steps without data-dependent operations can run on it: DORA's encoder
-    # losses, CQL and EDAC (not ESCP's, FOCAL's or CORRO's task selections, nor COMBO's rollouts).
-    model = DORA(dataset=random_collected, **{**TINY_DORA, "device": "meta", "encoder_steps": 0}, learner=learner)
+    # It holds no data, so only the steps without data-dependent operations can run on it: the encoders'
+    # losses but CORRO's, CQL and EDAC (not COMBO's rollouts).
+    model = _sync_free_dora(random_collected, encoder, device="meta", encoder_steps=0, learner=learner)
     assert {p.device.type for p in model.policy.parameters()} == {"meta"}
     encoder = model.policy.context_encoder
     encoder.train(True)
@@ -408,7 +431,7 @@ def test_the_training_steps_keep_every_tensor_on_the_models_device(random_collec
         loss, logs = encoder.representation_loss(upload(windows, model.device), upload(task_ids, model.device))
     loss.backward()
     model.encoder_optimizer.step()
-    assert {t.device.type for t in [loss, *logs.values(), encoder.task_means]} == {"meta"}
+    assert {t.device.type for t in [loss, *logs.values(), *encoder.buffers()]} == {"meta"}
     encoder.train(False)
     encoder.requires_grad_(False)
     model.encoder_trained = True

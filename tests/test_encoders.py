@@ -107,6 +107,29 @@ def test_authors_distortion_by_hand() -> None:
     th.testing.assert_close(loss, th.tensor(expected))
 
 
+def test_authors_distortion_masks_the_unseen_tasks_out() -> None:
+    # 5 tasks, two never seen: the loss over all tasks against the rows and columns of the seen tasks alone.
+    encoder = DoraEncoder(OBS, ACT, history_len=4, latent_dim=2, authors_distortion=True, authors_radius=2.0)
+    encoder.setup_tasks(5)
+    th.manual_seed(2)
+    for batch_tasks in ([3, 0, 3], [0]):
+        task_ids = th.tensor(batch_tasks)
+        z = th.randn(len(task_ids), 2)
+        before = encoder.task_means.clone()
+        loss = encoder.distortion_loss(z, task_ids)
+        seen = [t for t in range(5) if encoder.task_seen[t]]
+        assert seen == [0, 3]
+        means = encoder.task_means
+        queries = {t: z[task_ids == t].mean(0) if t in batch_tasks else means[t] for t in seen}
+        rows = []
+        for i in seen:
+            d = {j: float(((queries[j] - means[i]).square().sum() + 1e-6).sqrt()) for j in seen}
+            logits = [-d[i] / 2.0] + [-d[j] / 2.0 for j in seen]
+            rows.append(-logits[0] + math.log(sum(math.exp(x) for x in logits)))
+        th.testing.assert_close(loss, th.tensor(sum(rows) / len(rows)))
+        assert th.equal(encoder.task_means[[1, 2, 4]], before[[1, 2, 4]])
+
+
 def test_leaky_relu_token_layer() -> None:
     assert isinstance(_encoder(token_activation="leaky_relu").token_layer[1], th.nn.LeakyReLU)
     assert isinstance(_encoder().token_layer[1], th.nn.ReLU)

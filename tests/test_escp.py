@@ -48,6 +48,27 @@ def test_diversity_is_minus_log_det_of_the_kernel(kernel: str) -> None:
     th.testing.assert_close(encoder.diversity_loss(z0, th.tensor([0, 0])), th.tensor(expected, dtype=th.float32))
 
 
+def test_diversity_masks_the_unseen_tasks_out_of_the_kernel() -> None:
+    # 6 tasks, of which the batches show some: the loss over all tasks (unseen ones as identity rows) against
+    # -log det of the kernel over the seen tasks alone, listed here one by one.
+    th.manual_seed(1)
+    encoder = EscpEncoder(OBS, ACT, history_len=4, latent_dim=2, rbf_radius=2.0)
+    encoder.setup_tasks(6)
+    for batch_tasks in ([1, 4, 4], [4, 2], [2]):
+        task_ids = th.tensor(batch_tasks)
+        z = th.randn(len(task_ids), 2)
+        encoder.consistency_loss(z, task_ids)
+        rows = []
+        for task in range(6):
+            if task in batch_tasks:
+                rows.append(z[task_ids == task].mean(0))
+            elif encoder.task_seen[task]:
+                rows.append(encoder.task_means[task])
+        y = th.stack(rows).double()
+        expected = -th.logdet(encoder.kernel_matrix(y)).float()
+        th.testing.assert_close(encoder.diversity_loss(z, task_ids), expected)
+
+
 def test_diversity_is_off_while_the_clusters_are_loose() -> None:
     windows, task_ids = th.randn(12, 4, 5), th.arange(12) % 3
     loose = _encoder(consistency_threshold=0.0)  # L_con >= 0 always: diversity off

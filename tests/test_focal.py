@@ -48,6 +48,18 @@ def test_distance_metric_loss_by_hand() -> None:
     th.testing.assert_close(loss, th.tensor(expected_pos + expected_neg))
 
 
+def test_invalid_embeddings_take_no_part_in_any_pair() -> None:
+    # The hand-worked batch above with two invalid rows inserted (windows without a transition): the same loss.
+    e = th.tensor([[0.0, 0.0], [5.0, 5.0], [1.0, 0.0], [0.0, 2.0], [-3.0, 1.0]])
+    valid = th.tensor([True, False, True, True, False])
+    loss, pos, neg = distance_metric_loss(e, th.tensor([0, 0, 0, 1, 1]), valid=valid)
+    expected_pos = math.sqrt(0.5 + 1e-3) / (1 + 1e-3)
+    expected_neg = (1 / (2.0 + 0.1) + 1 / (2.5 + 0.1)) / (2 + 1e-3)
+    th.testing.assert_close(pos, th.tensor(expected_pos))
+    th.testing.assert_close(neg, th.tensor(expected_neg))
+    th.testing.assert_close(loss, th.tensor(expected_pos + expected_neg))
+
+
 def test_same_task_pairs_pull_and_different_task_pairs_push() -> None:
     start = th.tensor([[0.0, 0.0], [0.4, 0.0], [0.5, 0.5]])
     distances = {}

@@ -128,14 +128,18 @@ class DoraEncoder(GruWindowEncoder):
     def _authors_distortion_loss(self, z: th.Tensor, task_ids: th.Tensor) -> th.Tensor:
         """The authors' InfoNCE over task means (module docstring)."""
         self.update_task_means(z, task_ids, AUTHORS_EMA_LAMBDA)
-        present, batch_means = self.batch_task_means(z, task_ids)
-        absent = self.seen_absent_tasks(present)
-        queries = th.cat([batch_means, self.task_means[absent]])
-        keys = self.task_means[th.cat([present, absent])]
+        # All tasks in their order, the unseen ones masked out (no data-dependent sizes): the order of the rows and
+        # of the columns after the first changes no row's cross-entropy and not their mean.
+        queries, present = self.task_queries(z, task_ids)
+        keys, seen = self.task_means, self.task_seen | present
         distance = ((queries.unsqueeze(0) - keys.unsqueeze(1)).square().sum(-1) + 1e-6).sqrt()  # [key i, query j]
-        logits = th.cat([distance.diagonal().unsqueeze(1), distance], dim=1)
-        target = th.zeros(len(keys), dtype=th.long, device=z.device)
-        return F.cross_entropy(-logits / self.authors_radius, target)
+        scores = -th.cat([distance.diagonal().unsqueeze(1), distance], dim=1) / self.authors_radius
+        scores = scores.masked_fill(
+            th.cat([seen.new_zeros(1), ~seen]).unsqueeze(0), -th.inf
+        )  # unseen queries: no column
+        target = th.zeros(self.n_tasks, dtype=th.long, device=z.device)
+        rows = F.cross_entropy(scores, target, reduction="none")
+        return th.where(seen, rows, 0.0).sum() / seen.sum()  # unseen keys: no row
 
     def debias_loss(self, windows: th.Tensor, prefixes: th.Tensor) -> th.Tensor:
         """Eq. 5: ``sum_{t=2..H} KL[p(. | tau_{1:t}) || p(. | tau_{1:t-1})]``, averaged over the windows.

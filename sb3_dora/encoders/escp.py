@@ -115,13 +115,20 @@ class EscpEncoder(GruWindowEncoder):
     def diversity_loss(self, z: th.Tensor, task_ids: th.Tensor) -> th.Tensor:
         """``L_div = -log det K`` over the batch's task means and the stored means of absent seen tasks (float64).
 
+        The kernel is built over all tasks, each unseen task's row and column replaced by the identity's: its
+        determinant is the seen tasks' kernel's (the order of the tasks does not change a determinant), with no
+        operation whose size depends on the data.
+
         :param z: ``(batch, latent_dim)``
         :param task_ids: ``(batch,)``
         :return: the scalar loss
         """
-        present, batch_means = self.batch_task_means(z, task_ids)
-        y = th.cat([batch_means, self.task_means[self.seen_absent_tasks(present)].detach()]).double()
-        return -th.logdet(self.kernel_matrix(y)).to(z.dtype)
+        queries, present = self.task_queries(z, task_ids)
+        seen = self.task_seen | present
+        both_seen = seen.unsqueeze(0) & seen.unsqueeze(1)
+        eye = th.eye(self.n_tasks, dtype=th.float64, device=z.device)
+        kernel = th.where(both_seen, self.kernel_matrix(queries.double()), eye)
+        return -th.logdet(kernel).to(z.dtype)
 
     def representation_loss(self, windows: th.Tensor, task_ids: th.Tensor) -> tuple[th.Tensor, dict[str, th.Tensor]]:
         """``L = w_con L_con + w_div L_div``, the diversity term off while ``L_con >= consistency_threshold``.

@@ -50,7 +50,11 @@ def transition_mlp(in_dim: int, hidden: list[int], out_dim: int) -> nn.Sequentia
 
 
 def distance_metric_loss(
-    embeddings: th.Tensor, task_ids: th.Tensor, epsilon: float = 1e-3, neg_offset: float = 0.1
+    embeddings: th.Tensor,
+    task_ids: th.Tensor,
+    epsilon: float = 1e-3,
+    neg_offset: float = 0.1,
+    valid: th.Tensor | None = None,
 ) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
     """FOCAL's ``z_loss`` over all unordered pairs of embeddings.
 
@@ -58,6 +62,8 @@ def distance_metric_loss(
     :param task_ids: ``(n,)``
     :param epsilon: added inside the positive square root and to the pair counts (FOCAL: 1e-3)
     :param neg_offset: added to ``D^2`` in the negative term (FOCAL: ``100 * epsilon`` = 0.1)
+    :param valid: ``(n,)``: only the pairs of two valid embeddings count (default: all); the same loss as on
+        the valid embeddings alone, without selecting them (an operation whose size depends on the data)
     :return: the loss, and its positive and negative parts
     """
     sq_norms = embeddings.square().sum(-1)
@@ -65,6 +71,8 @@ def distance_metric_loss(
     d2 = (sq_norms.unsqueeze(0) + sq_norms.unsqueeze(1) - 2 * embeddings @ embeddings.T).clamp(min=0.0)
     d2 = d2 / embeddings.shape[-1]
     upper = th.ones_like(d2, dtype=th.bool).triu(diagonal=1)
+    if valid is not None:
+        upper = upper & valid.unsqueeze(0) & valid.unsqueeze(1)
     same = task_ids.unsqueeze(0) == task_ids.unsqueeze(1)
     positive, negative = upper & same, upper & ~same
     pos = th.where(positive, (d2 + epsilon).sqrt(), 0.0).sum() / (positive.sum() + epsilon)
@@ -126,14 +134,13 @@ class FocalEncoder(ContextEncoder):
         """
         self.check_windows(windows)
         embeddings, mask = self.embed_transitions(windows)
-        if self.pairs == "window":
-            real = mask.any(1)  # a window without a transition has no z to place
-            items, ids = masked_mean(embeddings, mask)[real], task_ids[real]
+        if self.pairs == "window":  # a window without a transition has no z to place: its pairs do not count
+            metric, pos, neg = distance_metric_loss(masked_mean(embeddings, mask), task_ids, valid=mask.any(1))
         else:
             items, ids = embeddings[mask], task_ids.unsqueeze(1).expand_as(mask)[mask]
             if len(items) > self.max_transition_pairs:
                 keep = th.randperm(len(items), device=items.device)[: self.max_transition_pairs]
                 items, ids = items[keep], ids[keep]
-        metric, pos, neg = distance_metric_loss(items, ids)
+            metric, pos, neg = distance_metric_loss(items, ids)
         loss = self.loss_weight * metric
         return loss, {"metric_loss": metric.detach(), "positive_loss": pos.detach(), "negative_loss": neg.detach()}

@@ -75,23 +75,24 @@ class GruWindowEncoder(ContextEncoder):
         self.check_windows(windows)
         return self.prefix_means(windows)[:, -1]
 
-    def batch_task_means(self, z: th.Tensor, task_ids: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
-        """The mean ``z`` of each task present in the batch (with gradient).
+    def task_queries(self, z: th.Tensor, task_ids: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        """Every task's mean ``z`` in the batch (with gradient) where it is present, else its stored mean (detached).
+
+        Computed for all ``n_tasks`` tasks in their order, with no operation whose output size depends on the data:
+        the losses that work on the seen tasks alone mask the others (``task_seen``), so on a GPU they never wait
+        for the device.
 
         :param z: ``(batch, latent_dim)``
         :param task_ids: ``(batch,)``
-        :return: the present tasks' ids (ascending) and their means ``(n_present, latent_dim)``
+        :return: the queries ``(n_tasks, latent_dim)`` and whether each task is in the batch ``(n_tasks,)``
         """
         sums = th.zeros(self.n_tasks, z.shape[-1], device=z.device, dtype=z.dtype).index_add(0, task_ids, z)
-        counts = th.bincount(task_ids, minlength=self.n_tasks).to(z.dtype)
-        present = th.nonzero(counts > 0).squeeze(-1)
-        return present, sums[present] / counts[present, None]
-
-    def seen_absent_tasks(self, present: th.Tensor) -> th.Tensor:
-        """:return: the ids (ascending) of the tasks seen before that are not in ``present``."""
-        absent = self.task_seen.clone()
-        absent[present] = False
-        return th.nonzero(absent).squeeze(-1)
+        counts = th.zeros(self.n_tasks, device=z.device, dtype=z.dtype).index_add_(
+            0, task_ids, th.ones_like(task_ids, dtype=z.dtype)
+        )
+        present = counts > 0
+        batch_means = sums / counts.clamp(min=1)[:, None]
+        return th.where(present[:, None], batch_means, self.task_means.detach().to(z.dtype)), present
 
     def update_task_means(self, z: th.Tensor, task_ids: th.Tensor, rate: float) -> None:
         """``zbar_j <- rate * mean_batch(z_j) + (1 - rate) * zbar_j`` for the tasks in the batch (detached); a task
@@ -99,7 +100,7 @@ class GruWindowEncoder(ContextEncoder):
 
         Computed for every task and kept where the task is in the batch, in place: no operation whose output size
         depends on the data (``nonzero``, ``bincount``), so on a GPU the encoder step never waits for the device.
-        The present tasks' values are :meth:`batch_task_means`' arithmetic, element for element.
+        The present tasks' values are :meth:`task_queries`' arithmetic, element for element.
 
         :param z: ``(batch, latent_dim)``
         :param task_ids: ``(batch,)``
