@@ -8,7 +8,8 @@ kernels and as integer kernels on the same bits (``_relu_`` and ``_relu_backward
 reduction, a plain copy for scale; one Adam step of the paper-size critics' parameters, foreach against
 fused; and single matmuls at the shapes of a DORA update (the critics' CQL pass, the actor's and the critics'
 256- and 512-row passes, the GRU encoder's input projection and recurrent step), where bfloat16's fixed cost per
-call shows.
+call shows; and one hidden layer of the critics' CQL pass as its forward and backward run it (the bias inside the
+matmul, the gradients' two matmuls).
 
     python benchmarks/critic_kernels.py [--threads N] [--calls 50]
 """
@@ -91,6 +92,27 @@ def main() -> None:
             )
             cells += f" {seconds * 1e6:>8.1f} {2 * m * k * n / seconds / 1e9:>7.0f}"
         print(f"{label:<44}{cells}")
+
+    # One hidden layer of the fused critics' CQL pass, as its forward and backward call it: the bias inside the
+    # matmul (baddbmm broadcasts it into the output first) and the weight gradient, whose left operand x^T is
+    # the saved activation transposed.
+    print(f"\n{'a critic layer of the CQL pass, 2 x (7936, 256, 256)':<52} {'float32':>16} {'bfloat16':>16}")
+    flop = 2 * 2 * 7936 * 256 * 256
+    cells: dict[str, str] = {}
+    for dtype in (th.float32, th.bfloat16):
+        x, g = th.randn(2, 7936, 256, dtype=dtype), th.randn(2, 7936, 256, dtype=dtype)
+        w, b = th.randn(2, 256, 256, dtype=dtype), th.randn(2, 1, 256, dtype=dtype)
+        layer = {
+            "forward without the bias: bmm(x, W)": lambda x=x, w=w: th.bmm(x, w),
+            "forward: baddbmm(b, x, W) (ours)": lambda x=x, w=w, b=b: th.baddbmm(b, x, w),
+            "input gradient: bmm(g, W^T)": lambda g=g, w=w: th.bmm(g, w.transpose(1, 2)),
+            "weight gradient: bmm(x^T, g)": lambda x=x, g=g: th.bmm(x.transpose(1, 2), g),
+        }
+        for name, fn in layer.items():
+            seconds = min(per_call_ms(fn, max(3, args.calls // 5)) for _ in range(5)) / 1e3
+            cells[name] = cells.get(name, "") + f" {seconds * 1e6:>8.1f} {flop / seconds / 1e9:>7.0f}"
+    for name, row in cells.items():
+        print(f"{name:<52}{row}")
 
 
 if __name__ == "__main__":
