@@ -134,9 +134,8 @@ class DoraEncoder(GruWindowEncoder):
         keys, seen = self.task_means, self.task_seen | present
         distance = ((queries.unsqueeze(0) - keys.unsqueeze(1)).square().sum(-1) + 1e-6).sqrt()  # [key i, query j]
         scores = -th.cat([distance.diagonal().unsqueeze(1), distance], dim=1) / self.authors_radius
-        scores = scores.masked_fill(
-            th.cat([seen.new_zeros(1), ~seen]).unsqueeze(0), -th.inf
-        )  # unseen queries: no column
+        unseen_query = th.cat([seen.new_zeros(1), ~seen])  # column 0 is each row's positive
+        scores = scores.masked_fill(unseen_query.unsqueeze(0), -th.inf)  # unseen queries: no column
         target = th.zeros(self.n_tasks, dtype=th.long, device=z.device)
         rows = F.cross_entropy(scores, target, reduction="none")
         return th.where(seen, rows, 0.0).sum() / seen.sum()  # unseen keys: no row
