@@ -9,6 +9,12 @@ from pathlib import Path
 
 from sb3_dora.data.storage import STORAGE_FORMATS, DatasetError, checksum
 
+#: ``--device``'s help: where the trainings run.
+DEVICE_HELP = (
+    "the trainings' device: auto (default: the config's; SB3's, a GPU when there is one), cpu, cuda, cuda:N; with "
+    "--backend ray a GPU device makes each training ask Ray for a GPU"
+)
+
 
 def _int_list(text: str) -> list[int]:
     try:
@@ -86,6 +92,13 @@ def _run_settings(args: argparse.Namespace) -> tuple[Path, dict]:
         settings = pipeline.read_settings(out)  # a stage of an existing run (raises if DIR is not one)
         if args.seeds is not None:
             settings["seeds"] = args.seeds
+        for key, given, default in (("precision", args.precision, "float32"), ("device", args.device, "auto")):
+            ran = settings["dora"].get(key, default)
+            if given is not None and given != ran:
+                raise ValueError(
+                    f"{out} was run with {key} {ran!r}, not {given!r}: leave --{key} out to go on with it, or use "
+                    "another --out."
+                )
         if args.methods is not None:
             missing = [m for m in args.methods if m not in settings["methods"]]
             if missing:
@@ -96,7 +109,7 @@ def _run_settings(args: argparse.Namespace) -> tuple[Path, dict]:
             settings["methods"] = {m: settings["methods"][m] for m in args.methods}
         return out, settings
     settings = pipeline.resolve_settings(
-        args.env, args.preset or "quickstart", args.seeds, args.config, args.methods, args.precision
+        args.env, args.preset or "quickstart", args.seeds, args.config, args.methods, args.precision, args.device
     )
     if args.command == "run":
         pipeline.check_report_requirements(settings)  # before minutes of work, not after them
@@ -164,6 +177,7 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
         ray_address=args.ray_address,
         precision=args.precision,
         checkpoint=_checkpoint(args),
+        device=args.device,
     )
     print(report.read_text().split("The run's full report")[0].rstrip())
     print(f"\n{args.name}: {report.resolve()}\ntable: {report.with_suffix('.csv').resolve()}")
@@ -230,6 +244,7 @@ def build_parser() -> argparse.ArgumentParser:
             help="training precision (default: the config's, float32); bfloat16 is mixed precision for CPUs with "
             "AMX / AVX-512 BF16 and for GPUs",
         )
+        stage.add_argument("--device", default=None, help=DEVICE_HELP)
         stage.add_argument("--no-progress", action="store_true", help="no progress bars")
         if name != "report":
             stage.add_argument(
@@ -271,6 +286,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--experiments", default=None, help="an experiments file (default: zoo_configs/experiments.yml)"
     )
     experiment.add_argument("--precision", choices=("float32", "bfloat16"), default=None, help="training precision")
+    experiment.add_argument("--device", default=None, help=DEVICE_HELP)
     experiment.add_argument("--n-jobs", type=int, default=2, help="jobs at once")
     experiment.add_argument("--threads", type=int, default=1, help="torch threads of each job")
     experiment.add_argument("--checkpoint-every-steps", type=int, default=None, help="steps between checkpoints")

@@ -118,6 +118,7 @@ def resolve_experiment(
     config: str | os.PathLike | None = None,
     experiments: str | os.PathLike | None = None,
     precision: str | None = None,
+    device: str | None = None,
 ) -> tuple[dict[str, Any], dict[str, str], dict[str, Any]]:
     """The pipeline settings of one experiment: the preset's run, with the experiment's variants as its methods.
 
@@ -128,6 +129,7 @@ def resolve_experiment(
     :param config: a dora.yml, default the packaged one
     :param experiments: an experiments.yml, default the packaged one
     :param precision: ``"float32"`` or ``"bfloat16"`` for every training
+    :param device: the trainings' device (:func:`sb3_dora.pipeline.check_device`)
     :return: the settings (:func:`sb3_dora.pipeline.resolve_settings`; ``methods`` holds the variants that are
         trained), ``trained_as`` (each variant -> the method of the run whose results are its own) and the
         experiment's entry
@@ -176,7 +178,7 @@ def resolve_experiment(
         raise ValueError(f"Experiment {name!r} names no variant.")
 
     methods = list(dict.fromkeys(d["method"] for d in definitions.values()))
-    settings = pipeline.resolve_settings(env_id, preset, seeds, config, methods, precision)
+    settings = pipeline.resolve_settings(env_id, preset, seeds, config, methods, precision, device)
     evaluate = settings["evaluate"]
     evaluate["protocols"] = [*evaluate["protocols"], *(p for p in protocols if p not in evaluate["protocols"])]
     collect_tasks = settings["collect"].get("tasks")
@@ -371,6 +373,7 @@ def run_experiment(
     ray_address: str | None = None,
     precision: str | None = None,
     checkpoint: dict[str, Any] | None = None,
+    device: str | None = None,
 ) -> Path:
     """Run one experiment: collect (once), train and evaluate every variant not done yet, report.
 
@@ -388,9 +391,10 @@ def run_experiment(
     :param ray_address: an existing Ray cluster's address
     :param precision: ``"float32"`` or ``"bfloat16"``
     :param checkpoint: ``every_steps`` / ``every_minutes`` of the trainings' checkpoints
+    :param device: the trainings' device, ``auto`` (default: the config's), ``cpu``, ``cuda`` or ``cuda:N``
     :return: the path of ``out/NAME.md``
     """
-    settings, trained_as, spec = resolve_experiment(name, env_id, preset, seeds, config, experiments, precision)
+    settings, trained_as, spec = resolve_experiment(name, env_id, preset, seeds, config, experiments, precision, device)
     pipeline.check_report_requirements(settings)
     runner = make_backend(backend, n_jobs, threads, ray_address)  # fails here when Ray is missing
     out = pipeline.prepare_run(out, settings)

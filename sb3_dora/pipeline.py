@@ -203,6 +203,23 @@ def method_algorithm(settings: dict[str, Any], method: str) -> type:
     return {"dora": DORA, "promptdt": PromptDT}[name]
 
 
+def check_device(device: str) -> str:
+    """A training device as a run's settings hold it: ``auto`` (SB3's: a GPU when there is one) or a torch device
+    (``cpu``, ``cuda``, ``cuda:1``).
+
+    :return: ``device``
+    :raises ValueError: for anything else
+    """
+    import torch
+
+    if device != "auto":
+        try:
+            torch.device(device)
+        except RuntimeError as error:
+            raise ValueError(f"Unknown device {device!r}: use auto, cpu, cuda or cuda:N.") from error
+    return device
+
+
 def resolve_settings(
     env_id: str | None,
     preset: str,
@@ -210,6 +227,7 @@ def resolve_settings(
     config: str | os.PathLike | None = None,
     methods: Sequence[str] | None = None,
     precision: str | None = None,
+    device: str | None = None,
 ) -> dict[str, Any]:
     """The settings of a run: the env's DORA entry with the preset's replacements, and the methods it runs.
 
@@ -219,6 +237,8 @@ def resolve_settings(
     :param config: a dora.yml, default the packaged one
     :param methods: names of the config's method registry, default the preset's ``methods`` (or ``dora``)
     :param precision: ``"float32"`` or ``"bfloat16"`` for every training (default the config's)
+    :param device: the trainings' device (:func:`check_device`; default the config's, ``auto``); a method whose
+        device is a GPU asks a Ray backend for one
     :return: ``env_id``, ``preset``, ``seeds``, ``methods`` (name -> registry entries), ``checkpoint``
         (``every_steps``, ``every_minutes`` of the trainings' checkpoints), ``collect`` (tasks,
         transitions, sac), ``dora`` (constructor arguments shared by the methods), ``n_timesteps`` (CQL steps),
@@ -244,6 +264,8 @@ def resolve_settings(
     dora = merge(load_hyperparams(env_id, config_path), chosen.get("dora") or {})
     if precision is not None:
         dora["precision"] = precision
+    if device is not None:
+        dora["device"] = check_device(device)
     n_timesteps = int(float(dora.pop("n_timesteps")))
     dora.pop("dataset", None)  # the run's own data folder replaces it
     collect = dict(chosen.get("collect") or {})
@@ -868,6 +890,7 @@ def run(
     threads: int = DEFAULT_THREADS,
     ray_address: str | None = None,
     precision: str | None = None,
+    device: str | None = None,
 ) -> Path:
     """Collect, train, evaluate and report, reusing whatever stage an earlier run finished (an unfinished
     training goes on from its checkpoint).
@@ -886,9 +909,10 @@ def run(
         whatever the backend and ``n_jobs``)
     :param ray_address: an existing Ray cluster's address, default a local Ray
     :param precision: ``"float32"`` or ``"bfloat16"`` for every training (default the config's)
+    :param device: the trainings' device, ``auto`` (default: the config's), ``cpu``, ``cuda`` or ``cuda:N``
     :return: the report's path
     """
-    settings = resolve_settings(env_id, preset, seeds, config, methods, precision)
+    settings = resolve_settings(env_id, preset, seeds, config, methods, precision, device)
     check_report_requirements(settings)
     runner = make_backend(backend, n_jobs, threads, ray_address)  # fails here when Ray is missing
     out = prepare_run(out, settings)
@@ -898,6 +922,7 @@ def run(
 
 
 __all__ = [
+    "check_device",
     "collect_stage",
     "evaluate_stage",
     "load_methods",

@@ -82,6 +82,11 @@ def test_stage_subcommands_and_refused_settings(
     other.write_text(tiny_config.read_text().replace("encoder_steps: 40", "encoder_steps: 41"))
     code = main(["run", "--preset", "tiny", "--config", str(other), "--out", str(finished_run)])
     assert code == 1 and "other settings (they differ in: dora)" in capsys.readouterr().err
+    # A stage of the finished run with another precision or device is refused before any work, naming both.
+    for flag, value, ran in (("--precision", "bfloat16", "'float32'"), ("--device", "cuda", "'cpu'")):
+        assert main(["train", "--out", str(finished_run), flag, value]) == 1
+        assert f"was run with {flag[2:]} {ran}, not '{value}'" in capsys.readouterr().err
+    assert main(["evaluate", "--out", str(finished_run), "--device", "cpu", "--no-progress"]) == 0  # the run's own
     # A stage whose input is missing says which command makes it.
     assert main(["train", "--preset", "tiny", "--config", str(tiny_config), "--out", str(tmp_path / "new")]) == 1
     assert "sb3-dora run --out" in capsys.readouterr().err
@@ -245,6 +250,19 @@ def test_a_missing_optional_package_is_named_before_any_work(
         pipeline.check_report_requirements(
             pipeline.resolve_settings(None, "tiny", config=tiny_config, methods=["focal"])
         )
+
+
+def test_the_device_reaches_every_training_and_a_gpu_asks_ray_for_one(tmp_path: Path) -> None:
+    methods = ["dora", "promptdt"]
+    settings = pipeline.resolve_settings(None, "quickstart", methods=methods, device="cuda:1")
+    assert {pipeline.method_settings(settings, m)["device"] for m in methods} == {"cuda:1"}
+    assert {job.gpus for job in pipeline.stage_jobs(tmp_path, settings, ["train"])} == {1.0}
+    for device in ("cpu", "auto"):
+        settings = pipeline.resolve_settings(None, "quickstart", methods=methods, device=device)
+        assert {job.gpus for job in pipeline.stage_jobs(tmp_path, settings, ["train"])} == {0.0}
+    assert "device" not in pipeline.resolve_settings(None, "quickstart")["dora"]  # the config's, SB3's auto
+    with pytest.raises(ValueError, match="Unknown device 'gpu0': use auto, cpu, cuda or cuda:N"):
+        pipeline.resolve_settings(None, "quickstart", device="gpu0")
 
 
 def test_a_methods_per_env_entries_apply_to_that_env_only() -> None:
