@@ -29,6 +29,7 @@ import signal
 import tempfile
 import time
 import uuid
+import warnings
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -361,10 +362,33 @@ class RayBackend(Backend):
             options = {"num_cpus": self.num_cpus} if self.address is None else {}
             ray.init(address=self.address, include_dashboard=False, log_to_driver=False, **options)
         try:
+            self._check_resources(ray, jobs)
             self._run(ray, Queue(), root, jobs, _Progress(jobs, bar))
         finally:
             if started:
                 ray.shutdown()
+
+    def _check_resources(self, ray: Any, jobs: Sequence[Job]) -> None:
+        """A job that asks for more CPUs or GPUs than any Ray node has would wait for ever. On a local Ray (no
+        ``address``) that is refused before any job starts; on a cluster, whose autoscaler may add nodes, it is a
+        warning."""
+        asked = {"CPU": float(self.threads), "GPU": max(job.gpus for job in jobs)}
+        nodes = [node.get("Resources", {}) for node in ray.nodes() if node.get("Alive", True)]
+        most = {kind: max((node.get(kind, 0.0) for node in nodes), default=0.0) for kind in asked}
+        short = [kind for kind, n in asked.items() if n > most[kind]]
+        if not short:
+            return
+        where = "the local Ray" if self.address is None else f"the Ray at {self.address}"
+        message = "; ".join(
+            f"the jobs ask Ray for {asked[k]:g} {k}(s) each and no node of {where} has more than {most[k]:g}"
+            for k in short
+        )
+        if self.address is None:
+            raise ValueError(
+                f"{message[0].upper()}{message[1:]}: train on the CPU (--device cpu), ask for fewer --threads, or "
+                "give --ray-address of a cluster that has them."
+            )
+        warnings.warn(f"{message}: they wait until the cluster has such a node.", UserWarning, stacklevel=3)
 
     def _run(self, ray: Any, queue: Any, root: Path, jobs: Sequence[Job], progress: _Progress) -> None:
         shared: dict[str, Any] = {}  # one object per read path: the data go to the object store once

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.util
 import shutil
 import sys
@@ -181,5 +182,15 @@ def test_ray_writes_the_files_of_a_serial_run(serial_grid: Path, tiny_config: Pa
         with pytest.raises(RuntimeError, match="job b failed"):
             RayBackend(threads=1).run(tmp_path, _jobs({"a": "x", "b": "fail"}))
         assert (tmp_path / "early" / "b.txt").read_text() == "early b" and not (tmp_path / "b.out").exists()
+
+        # A job asking for a GPU, or more CPUs than a node has, would wait for ever: refused before any job runs.
+        gpu_job = [dataclasses.replace(job, gpus=1.0) for job in _jobs({"c": "x"})]
+        with pytest.raises(ValueError, match=r"ask Ray for 1 GPU\(s\) each and no node of the local Ray has more "):
+            RayBackend(threads=1).run(tmp_path, gpu_job)
+        with pytest.raises(ValueError, match=r"ask Ray for 3 CPU\(s\) each.*more than 2: .*--device cpu"):
+            RayBackend(threads=3).run(tmp_path, _jobs({"d": "x"}))
+        with pytest.warns(UserWarning, match="they wait until the cluster has such a node"):
+            RayBackend(threads=1, address="auto")._check_resources(ray, gpu_job)
+        assert not (tmp_path / "early" / "c.txt").exists() and not (tmp_path / "early" / "d.txt").exists()
     finally:
         ray.shutdown()
