@@ -75,45 +75,45 @@ class GruWindowEncoder(ContextEncoder):
         self.check_windows(windows)
         return self.prefix_means(windows)[:, -1]
 
-    def task_queries(self, z: th.Tensor, task_ids: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
-        """Every task's mean ``z`` in the batch (with gradient) where it is present, else its stored mean (detached).
-
-        Computed for all ``n_tasks`` tasks in their order, with no operation whose output size depends on the data:
-        the losses that work on the seen tasks alone mask the others (``task_seen``), so on a GPU they never wait
-        for the device.
+    def batch_means(self, z: th.Tensor, task_ids: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        """Every task's mean ``z`` in the batch (zero where absent), with no operation whose output size depends on
+        the data (``nonzero``, ``bincount``): on a GPU it never waits for the device.
 
         :param z: ``(batch, latent_dim)``
         :param task_ids: ``(batch,)``
-        :return: the queries ``(n_tasks, latent_dim)`` and whether each task is in the batch ``(n_tasks,)``
+        :return: the means ``(n_tasks, latent_dim)`` and whether each task is in the batch ``(n_tasks,)``
         """
         sums = th.zeros(self.n_tasks, z.shape[-1], device=z.device, dtype=z.dtype).index_add(0, task_ids, z)
         counts = th.zeros(self.n_tasks, device=z.device, dtype=z.dtype).index_add_(
             0, task_ids, th.ones_like(task_ids, dtype=z.dtype)
         )
-        present = counts > 0
-        batch_means = sums / counts.clamp(min=1)[:, None]
+        return sums / counts.clamp(min=1)[:, None], counts > 0
+
+    def task_queries(self, z: th.Tensor, task_ids: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        """Every task's mean ``z`` in the batch (with gradient) where it is present, else its stored mean (detached).
+
+        Computed for all ``n_tasks`` tasks in their order (:meth:`batch_means`): the losses that work on the seen
+        tasks alone mask the others (``task_seen``).
+
+        :param z: ``(batch, latent_dim)``
+        :param task_ids: ``(batch,)``
+        :return: the queries ``(n_tasks, latent_dim)`` and whether each task is in the batch ``(n_tasks,)``
+        """
+        batch_means, present = self.batch_means(z, task_ids)
         return th.where(present[:, None], batch_means, self.task_means.detach().to(z.dtype)), present
 
     def update_task_means(self, z: th.Tensor, task_ids: th.Tensor, rate: float) -> None:
         """``zbar_j <- rate * mean_batch(z_j) + (1 - rate) * zbar_j`` for the tasks in the batch (detached); a task
         seen for the first time takes its batch mean; absent tasks keep theirs.
 
-        Computed for every task and kept where the task is in the batch, in place: no operation whose output size
-        depends on the data (``nonzero``, ``bincount``), so on a GPU the encoder step never waits for the device.
-        The present tasks' values are :meth:`task_queries`' arithmetic, element for element.
+        Computed for every task (:meth:`batch_means`) and kept where the task is in the batch, in place.
 
         :param z: ``(batch, latent_dim)``
         :param task_ids: ``(batch,)``
         :param rate: the moving average's rate (DORA's ``lambda``; ``1 - tau`` in ESCP's notation)
         """
         with th.no_grad():
-            z = z.detach().to(self.task_means.dtype)
-            sums = th.zeros_like(self.task_means).index_add_(0, task_ids, z)
-            counts = th.zeros(self.n_tasks, device=z.device, dtype=z.dtype).index_add_(
-                0, task_ids, th.ones_like(task_ids, dtype=z.dtype)
-            )
-            present = counts > 0
-            means = sums / counts.clamp(min=1)[:, None]
+            means, present = self.batch_means(z.detach().to(self.task_means.dtype), task_ids)
             rates = th.where(self.task_seen, rate, 1.0)[:, None]
             updated = rates * means + (1 - rates) * self.task_means
             self.task_means.copy_(th.where(present[:, None], updated, self.task_means))
