@@ -24,6 +24,7 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback
 from stable_baselines3.common.utils import configure_logger
 from tqdm.auto import tqdm
 
+from sb3_dora.allocator import retain_freed_memory
 from sb3_dora.checkpoint import Checkpointer
 
 SelfOffline = TypeVar("SelfOffline", bound="OfflineAlgorithm")
@@ -153,6 +154,7 @@ class OfflineAlgorithm(BaseAlgorithm):
         progress_bar: bool,
     ) -> tuple[int, BaseCallback]:
         # BaseAlgorithm._setup_learn resets the env to start collecting; offline, nothing is collected.
+        self._retain_freed_memory()
         self.start_time = time.time_ns()
         if reset_num_timesteps:
             self.num_timesteps = 0
@@ -163,6 +165,11 @@ class OfflineAlgorithm(BaseAlgorithm):
         if not self._custom_logger:
             self._logger = configure_logger(self.verbose, self.tensorboard_log, tb_log_name, reset_num_timesteps)
         return total_timesteps, self._init_callback(callback, progress_bar)
+
+    def _retain_freed_memory(self) -> None:
+        """On a CPU, keep the memory each step frees for the next one (:mod:`sb3_dora.allocator`; once a process)."""
+        if self.device.type == "cpu":
+            retain_freed_memory()
 
     def _autocast(self) -> AbstractContextManager:
         """Mixed precision of the forward passes: bfloat16 matmuls with ``precision="bfloat16"``, else float32 (an

@@ -395,6 +395,7 @@ class DORA(OfflineAlgorithm):
             raise ValueError("No dataset: pass dataset= to DORA(...) or call model.set_dataset(path) first.")
         if not hasattr(self, "_logger"):  # called on its own, outside learn
             self._logger = configure_logger(self.verbose, self.tensorboard_log, "DORA", True)
+        self._retain_freed_memory()
         self._restore_random_state()
         encoder = self.policy.context_encoder
         if not encoder.trainable:
