@@ -6,10 +6,11 @@ A training step on a CPU allocates its activations and gradients, megabytes each
 chunks: glibc sets it to twice the largest freed ``mmap`` chunk), and serves chunks above its ``mmap`` threshold (at
 most 32 MB) with ``mmap`` and ``munmap``. The next step then takes the same memory back one 4 KiB page at a time:
 each page is a page fault and is zeroed by the kernel, on the step's time. At the paper's sizes this came to
-8,500-11,900 faults per bfloat16 CQL update (1,200-2,800 in float32) in about half of the processes, and to none in
+8,500-11,900 faults per bfloat16 CQL update (1,200-4,900 in float32) in about half of the processes, and to none in
 the others (which processes, the measurements did not tell; at the ``cpu`` preset's sizes none faulted). With this
 setting no process faulted, and the median bfloat16 CQL update took 30.5 ms against 34.9 (processes taking turns;
-float32 and the encoders' updates within the noise: ``benchmarks/allocator.py``, ``benchmarks/RESULTS.md``).
+float32 gained less, the encoders' updates nothing beyond the noise: ``benchmarks/allocator.py``,
+``benchmarks/RESULTS.md``).
 
 :func:`retain_freed_memory` raises both thresholds to 1 GiB with ``mallopt``. These are the settings that
 ``MALLOC_MMAP_THRESHOLD_`` and ``MALLOC_TRIM_THRESHOLD_`` would give, but made inside the running process:
