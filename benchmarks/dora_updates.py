@@ -14,7 +14,8 @@ The fused critic's matmuls alone, at the CQL step's own shapes, give the ceiling
 precision's rates are set against that precision's matmul peak, measured in the same run, right after the
 row's updates; and since the machine's speed drifts during a run, the main table's rows take turns for
 ``--repeats`` rounds and each figure is the median of its rounds (the bfloat16 / float32 ratios the median of
-the rounds' ratios). ``--compile``
+the rounds' ratios). The main table also gives the minor page faults per CQL update of the row's process (on
+a CPU, a step that faults in its activations afresh runs slower: ``benchmarks/allocator.py``). ``--compile``
 adds a row per preset and precision with ``DORA(torch_compile=True)`` (the critics compiled), and the seconds
 its first three steps took (the compilation).
 """
@@ -23,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import itertools
+import math
 import statistics
 import time
 import warnings
@@ -84,6 +86,15 @@ def synthetic_dataset(
         meta = build_meta(arrays, "DoraCheetahGravity-v0", {}, task, obs_space, act_space, {})
         tasks.append(TaskDataset(arrays, meta))
     return MultiTaskDataset(tasks)
+
+
+def minor_faults() -> float:
+    """:return: this process's minor page faults so far (NaN where ``resource`` is missing, as on Windows)."""
+    try:
+        import resource
+    except ImportError:
+        return math.nan
+    return float(resource.getrusage(resource.RUSAGE_SELF).ru_minflt)
 
 
 def rate(step, seconds: float, sync) -> float:
@@ -218,6 +229,7 @@ class Row:
         self.encoder: list[float] = []
         self.cql: list[float] = []
         self.peak: list[float] = []
+        self.faults: list[float] = []  # minor page faults per CQL update
 
     def encoder_step(self) -> None:
         with self.encoder_model._autocast():
@@ -225,7 +237,16 @@ class Row:
 
     def measure(self, seconds: float, dtype: th.dtype) -> None:
         self.encoder.append(rate(self.encoder_step, seconds, self.sync))
-        self.cql.append(rate(lambda: self.model._offline_step(self.labels), seconds, self.sync))
+        updates = 0
+
+        def cql_step() -> None:
+            nonlocal updates
+            self.model._offline_step(self.labels)
+            updates += 1
+
+        faults = minor_faults()
+        self.cql.append(rate(cql_step, seconds, self.sync))
+        self.faults.append((minor_faults() - faults) / updates)
         self.peak.append(matmul_peak(self.device, 1.0, self.sync, dtype))
 
     def median(self, name: str) -> float:
@@ -277,7 +298,7 @@ def main() -> None:
     )
     print(
         f"{'preset':<10} {'precision':<9} {'compile':>7} {'encoder upd/s':>13} {'CQL upd/s':>10} {'CQL GFLOP/upd':>14}"
-        f" {'CQL GFLOP/s':>12} {'row peak':>9} {'of peak':>8} {'compile s':>9}"
+        f" {'CQL GFLOP/s':>12} {'row peak':>9} {'of peak':>8} {'compile s':>9} {'faults/upd':>10}"
     )
     for name in presets:
         preset = PRESETS[name]
@@ -295,7 +316,7 @@ def main() -> None:
                 f"{name:<10} {row.precision:<9} {'yes' if row.compiled else 'no':>7} {row.median('encoder'):>13.0f} "
                 f"{row.median('cql'):>10.1f} {row.flops / 1e9:>14.3f} {row.median('achieved'):>12.1f} "
                 f"{row.median('peak'):>9.1f} {row.median('fraction'):>8.0%} "
-                f"{row.warm_up if row.compiled else float('nan'):>9.1f}"
+                f"{row.warm_up if row.compiled else float('nan'):>9.1f} {row.median('faults'):>10.0f}"
             )
         base = {row.precision: row for row in rows if not row.compiled}
         if {"float32", "bfloat16"} <= base.keys():
