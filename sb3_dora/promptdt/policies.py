@@ -26,6 +26,8 @@ from stable_baselines3.common.preprocessing import get_action_dim
 from stable_baselines3.common.utils import is_vectorized_observation
 from torch import nn
 
+from sb3_dora.promptdt.dropout import CpuDropout
+
 #: ``state`` of :meth:`PromptDTPolicy.predict`: (states ``(n, L, obs)``, actions ``(n, L, |A|)``, returns-to-go
 #: ``(n, L)``, timesteps ``(n, L)``, steps held ``(n,)``), ``L = max(context_len, prompt_len + 1)``.
 PromptDTState = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
@@ -75,10 +77,13 @@ class PromptDecisionTransformer(nn.Module):
 
         self.embed, self.prompt_embed = embeddings(), embeddings()
         self.embed_ln = nn.LayerNorm(hidden)
-        self.embed_dropout = nn.Dropout(dropout)
+        self.embed_dropout = CpuDropout(dropout)
         layer = nn.TransformerEncoderLayer(
             hidden, n_heads, inner, dropout, activation="relu", batch_first=True, norm_first=True
         )
+        # The layer's own dropouts drew most of a CPU training step's time (CpuDropout's docstring); the attention
+        # weights' dropout, inside the attention kernel, stays torch's.
+        layer.dropout, layer.dropout1, layer.dropout2 = CpuDropout(dropout), CpuDropout(dropout), CpuDropout(dropout)
         self.blocks = nn.TransformerEncoder(layer, n_layers, enable_nested_tensor=False)
         self.final_ln = nn.LayerNorm(hidden)
         self.predict_action = nn.Sequential(nn.Linear(hidden, act_dim), nn.Tanh())

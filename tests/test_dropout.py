@@ -1,0 +1,79 @@
+"""Prompt-DT's CPU dropout: its mask built by hand from the same random draws, its rate, its scaling and gradient."""
+
+from __future__ import annotations
+
+import pytest
+import torch as th
+
+from sb3_dora.promptdt.dropout import LEVELS, CpuDropout, keep_mask
+
+
+def test_the_mask_is_four_fifteen_bit_draws_per_64_bit_draw_by_hand() -> None:
+    p, shape = 0.1, (3, 5)  # 15 elements: 4 draws, the last one's fourth quarter unused
+    th.manual_seed(7)
+    draws = th.empty(4, dtype=th.int64).random_().tolist()
+    threshold = round(p * LEVELS)  # 3277
+    expected = []
+    for value in draws:
+        for quarter in range(4):  # little-endian: the low 16 bits are the first element
+            expected.append(((value >> (16 * quarter)) & 0x7FFF) >= threshold)
+    th.manual_seed(7)
+    mask = keep_mask(shape, p)
+    assert mask.dtype == th.bool and mask.shape == shape
+    assert mask.flatten().tolist() == expected[:15]
+
+
+def test_the_mask_keeps_each_element_with_the_quantised_probability() -> None:
+    th.manual_seed(0)
+    n, p = 1 << 20, 0.1
+    mask = keep_mask((n,), p)
+    keep = 1 - round(p * LEVELS) / LEVELS  # 0.899994
+    tolerance = 4 * (keep * (1 - keep) / (n / 4)) ** 0.5
+    # Every quarter of the 64-bit draws (the top one has no sign bit of its own) keeps at the same rate.
+    for quarter in range(4):
+        assert abs(mask[quarter::4].float().mean().item() - keep) < tolerance
+    assert keep_mask((1000,), 0.0).all()
+    assert not keep_mask((1000,), 1.0).any()
+
+
+def test_cpu_dropout_scales_the_kept_elements_and_masks_the_gradient() -> None:
+    th.manual_seed(1)
+    x = th.randn(64, 33, requires_grad=True)
+    dropout = CpuDropout(0.25).train()
+    y = dropout(x)
+    kept = y != 0
+    assert 0 < kept.float().mean().item() < 1
+    th.testing.assert_close(y[kept], x[kept] / 0.75, rtol=0, atol=1e-6)
+    y.sum().backward()
+    assert th.equal(x.grad, kept.float() / 0.75)
+    # Evaluation, p = 0: the input itself; p = 1: zeros.
+    assert dropout.eval()(x) is x
+    assert CpuDropout(0.0).train()(x) is x
+    assert not CpuDropout(1.0).train()(x).any()
+
+
+def test_in_bfloat16_the_scale_is_applied_as_a_float32_scalar_like_atens_dropout() -> None:
+    th.manual_seed(2)
+    x = th.randn(4096).bfloat16()
+    y = CpuDropout(0.1).train()(x)
+    kept = y != 0
+    # x * (1 / 0.9) rounded once to bfloat16, not x * bfloat16(1 / 0.9) = x * 1.109375.
+    assert th.equal(y[kept], (x[kept].float() * (1 / 0.9)).bfloat16())
+    assert y.dtype == th.bfloat16
+
+
+def test_in_place_and_off_the_cpu() -> None:
+    th.manual_seed(3)
+    x = th.randn(100)
+    out = CpuDropout(0.5, inplace=True).train()(x)
+    assert out.data_ptr() == x.data_ptr()
+    meta = th.empty(8, 8, device="meta")
+    assert CpuDropout(0.1).train()(meta).device.type == "meta"  # nn.Dropout's path
+
+
+@pytest.mark.parametrize("p", [0.1, 0.5])
+def test_the_same_seed_gives_the_same_mask(p: float) -> None:
+    th.manual_seed(5)
+    first = keep_mask((17, 9), p)
+    th.manual_seed(5)
+    assert th.equal(first, keep_mask((17, 9), p))
