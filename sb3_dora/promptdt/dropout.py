@@ -54,7 +54,7 @@ class CpuDropout(nn.Dropout):
         if not self.training or self.p == 0 or x.device.type != "cpu":
             return super().forward(x)
         if self.p == 1:
-            return x * 0
+            return x.mul_(0) if self.inplace else x * 0
         # As ATen's CPU dropout: times the mask in x's dtype (converted once: a boolean factor would be converted
         # again in the backward pass), then times the scale as a scalar (in bfloat16 a scale tensor would be
         # rounded to 1.109375 before it multiplies).
