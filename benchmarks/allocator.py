@@ -4,8 +4,8 @@ Each measurement is a fresh process (the allocator's state is the process's): it
 chosen preset's sizes, warms it up, then runs ``--blocks`` blocks of ``--steps`` updates of the chosen stage
 and prints the minor page faults and the milliseconds per update of each block. ``default`` turns the library's
 setting off (``SB3_DORA_RETAIN_FREED_MEMORY=0``), ``retained`` leaves it on; the two take turns for ``--rounds``
-rounds, so that the machine's slow spells fall on both. Whether a default process faults depends on where its
-heap lies, so the table counts the processes that did.
+rounds, so that the machine's slow spells fall on both. Some default processes fault and others do not, so the
+table counts the processes that did.
 
     python benchmarks/allocator.py [--rounds 6] [--blocks 3] [--steps 20] [--preset paper]
         [--precisions bfloat16,float32] [--stages cql,encoder]
@@ -29,7 +29,7 @@ VARIANTS = ("default", "retained")
 def child(args: argparse.Namespace) -> None:
     """One process's measurement, printed as one JSON line."""
     import torch as th
-    from dora_updates import PRESETS, encoder_step, synthetic_dataset
+    from dora_updates import PRESETS, encoder_step, minor_faults, synthetic_dataset
 
     from sb3_dora import DORA
     from sb3_dora.allocator import retain_freed_memory
@@ -54,12 +54,12 @@ def child(args: argparse.Namespace) -> None:
         step()
     blocks = []
     for _ in range(args.blocks):
-        faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+        faults = minor_faults()
         start = time.perf_counter()
         for _ in range(args.steps):
             step()
         ms = (time.perf_counter() - start) / args.steps * 1e3
-        blocks.append({"ms": ms, "faults": (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - faults) / args.steps})
+        blocks.append({"ms": ms, "faults": (minor_faults() - faults) / args.steps})
     maxrss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(json.dumps({"blocks": blocks, "maxrss_mb": maxrss, "threads": th.get_num_threads()}))
 

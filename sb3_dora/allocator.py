@@ -32,6 +32,7 @@ from __future__ import annotations
 import ctypes
 import os
 import sys
+from collections.abc import Callable
 
 #: ``mallopt`` parameters (glibc's ``malloc.h``).
 M_TRIM_THRESHOLD = -1
@@ -62,6 +63,21 @@ def user_allocator_settings(environ: dict[str, str] | None = None) -> str | None
     return None
 
 
+def glibc_mallopt() -> Callable[[int, int], int] | None:
+    """:return: glibc's ``mallopt`` (``(param, value) -> 1 on success``), or None where the C library is not glibc
+    (macOS, Windows; musl has ``mallopt`` as a no-op and no ``gnu_get_libc_version``)."""
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        libc = ctypes.CDLL(None)
+        mallopt = libc.mallopt
+        libc.gnu_get_libc_version  # noqa: B018  (glibc only)
+    except (OSError, AttributeError):
+        return None
+    mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
+    return mallopt
+
+
 def retain_freed_memory() -> bool:
     """Keep freed memory in this process for reuse, so that a training step does not fault its pages back in.
 
@@ -77,15 +93,9 @@ def retain_freed_memory() -> bool:
     _applied = False
     if os.environ.get(OPT_OUT, "1").strip() == "0" or user_allocator_settings() is not None:
         return _applied
-    if not sys.platform.startswith("linux"):
+    mallopt = glibc_mallopt()
+    if mallopt is None:
         return _applied
-    try:
-        libc = ctypes.CDLL(None)
-        mallopt = libc.mallopt
-        libc.gnu_get_libc_version  # noqa: B018  (glibc only: musl has mallopt as a no-op and not this)
-    except (OSError, AttributeError):
-        return _applied
-    mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
     # The mmap threshold first: setting either value fixes both, and a trim threshold alone would leave the
     # mmap threshold at its 128 KiB start, so that every large tensor would be mmapped and faulted in. glibc
     # versions that cap the mmap threshold at 32 MiB (half their largest arena heap) refuse 1 GiB: then 32 MiB.

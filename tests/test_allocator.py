@@ -5,7 +5,6 @@ Each check runs in a fresh Python process: the setting is process-wide and acts 
 
 from __future__ import annotations
 
-import ctypes
 import json
 import os
 import subprocess
@@ -13,18 +12,9 @@ import sys
 
 import pytest
 
-from sb3_dora.allocator import OPT_OUT, user_allocator_settings
+from sb3_dora.allocator import OPT_OUT, glibc_mallopt, user_allocator_settings
 
-
-def _glibc() -> bool:
-    try:
-        ctypes.CDLL(None).gnu_get_libc_version  # noqa: B018
-    except (OSError, AttributeError):
-        return False
-    return sys.platform.startswith("linux")
-
-
-needs_glibc = pytest.mark.skipif(not _glibc(), reason="mallopt's thresholds are glibc's")
+needs_glibc = pytest.mark.skipif(glibc_mallopt() is None, reason="mallopt's thresholds are glibc's")
 
 # A 40 MB tensor made, filled and freed 8 times: above the 32 MiB that glibc's mmap threshold can reach by
 # itself, so by default each one is mmapped and each of its 9,766 pages faulted in again. The child prints

@@ -15,6 +15,8 @@ CPU (a GPU's dropout is one fused kernel) and in evaluation it is ``nn.Dropout``
 
 from __future__ import annotations
 
+import math
+
 import torch as th
 from torch import nn
 
@@ -33,9 +35,7 @@ def keep_mask(shape: th.Size | tuple[int, ...], p: float, device: th.device | st
     threshold = round(p * LEVELS)
     if threshold >= LEVELS:  # p = 1 (and 2**15 would not fit the 16-bit comparison)
         return th.zeros(shape, dtype=th.bool, device=device)
-    n = 1
-    for size in shape:
-        n *= int(size)
+    n = math.prod(shape)
     bits = th.empty((n + 3) // 4, dtype=th.int64, device=device).random_()  # 63 random bits in each
     sixteen = bits.view(th.int16)[:n].view(shape)
     # Each 16-bit quarter's low 15 bits are random (the top quarter's sign bit is always 0, the others' are
