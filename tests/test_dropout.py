@@ -5,7 +5,8 @@ from __future__ import annotations
 import pytest
 import torch as th
 
-from sb3_dora.promptdt.dropout import LEVELS, CpuDropout, keep_mask
+from sb3_dora.promptdt import dropout
+from sb3_dora.promptdt.dropout import BIT_VIEWS, LEVELS, CpuDropout, keep_bits, keep_mask, mask_bits
 
 
 def test_the_mask_is_four_fifteen_bit_draws_per_64_bit_draw_by_hand() -> None:
@@ -77,3 +78,29 @@ def test_the_same_seed_gives_the_same_mask(p: float) -> None:
     first = keep_mask((17, 9), p)
     th.manual_seed(5)
     assert th.equal(first, keep_mask((17, 9), p))
+
+
+@pytest.mark.parametrize("dtype", [th.bfloat16, th.float32, th.float64])
+@pytest.mark.parametrize("p", [0.0, 0.1, 0.5, 1.0])
+def test_keep_bits_are_the_masks_elements_as_all_ones_or_zeros(dtype: th.dtype, p: float) -> None:
+    th.manual_seed(11)
+    mask = keep_mask((37, 5), p)
+    th.manual_seed(11)
+    bits = keep_bits((37, 5), p, dtype)
+    assert bits.dtype == BIT_VIEWS[dtype] and bits.shape == (37, 5)
+    assert th.equal(bits, th.where(mask, -1, 0).to(bits.dtype))  # -1: every bit set
+    x = th.randn(37, 5, dtype=dtype)
+    masked = mask_bits(x, bits)
+    assert th.equal(masked[mask], x[mask])
+    assert masked[~mask].view(BIT_VIEWS[dtype]).eq(0).all()  # +0.0, also where x was negative
+
+
+def test_the_threshold_is_exact_at_the_edges_of_the_levels(monkeypatch: pytest.MonkeyPatch) -> None:
+    # A level equal to round(p * 2**15) is kept, one below it dropped; the extreme levels too.
+    threshold = round(0.1 * LEVELS)  # 3277
+    levels = [0, threshold - 1, threshold, threshold + 1, LEVELS - 1]
+    monkeypatch.setattr(dropout, "_random_levels", lambda shape, device: th.tensor(levels, dtype=th.int16))
+    assert keep_bits((5,), 0.1, th.float32).tolist() == [0, 0, -1, -1, -1]
+    assert keep_mask((5,), 0.1).tolist() == [False, False, True, True, True]
+    assert keep_bits((5,), 0.0, th.bfloat16).tolist() == [-1] * 5  # p = 0: every level kept
+    assert keep_bits((5,), 1 - 1 / LEVELS, th.bfloat16).tolist() == [0] * 4 + [-1]  # threshold 2**15 - 1

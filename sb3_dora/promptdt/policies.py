@@ -28,6 +28,7 @@ from stable_baselines3.common.utils import is_vectorized_observation
 from torch import nn
 
 from sb3_dora.promptdt.dropout import CpuDropout
+from sb3_dora.promptdt.layers import CpuTransformerEncoderLayer
 
 #: ``state`` of :meth:`PromptDTPolicy.predict`: (states ``(n, L, obs)``, actions ``(n, L, |A|)``, returns-to-go
 #: ``(n, L)``, timesteps ``(n, L)``, steps held ``(n,)``), ``L = max(context_len, prompt_len + 1)``.
@@ -79,11 +80,11 @@ class PromptDecisionTransformer(nn.Module):
         self.embed, self.prompt_embed = embeddings(), embeddings()
         self.embed_ln = nn.LayerNorm(hidden)
         self.embed_dropout = CpuDropout(dropout)
-        layer = nn.TransformerEncoderLayer(
+        layer = CpuTransformerEncoderLayer(
             hidden, n_heads, inner, dropout, activation="relu", batch_first=True, norm_first=True
         )
-        # The layer's own dropouts drew most of a CPU training step's time (CpuDropout's docstring); the attention
-        # weights' dropout, inside the attention kernel, stays torch's.
+        # The layer's own dropouts drew most of a CPU training step's time (CpuDropout's docstring); on a CPU in
+        # training, the feed-forward block's dropout and the attention weights' run in CpuTransformerEncoderLayer.
         layer.dropout, layer.dropout1, layer.dropout2 = CpuDropout(dropout), CpuDropout(dropout), CpuDropout(dropout)
         self.blocks = nn.TransformerEncoder(layer, n_layers, enable_nested_tensor=False)
         self.final_ln = nn.LayerNorm(hidden)
