@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch as th
 
@@ -9,10 +10,11 @@ from sb3_dora.promptdt import dropout
 from sb3_dora.promptdt.dropout import BIT_VIEWS, LEVELS, CpuDropout, keep_bits, keep_mask, mask_bits
 
 
-def test_the_mask_is_four_fifteen_bit_draws_per_64_bit_draw_by_hand() -> None:
+def test_the_mask_is_four_fifteen_bit_levels_per_64_bit_draw_by_hand() -> None:
     p, shape = 0.1, (3, 5)  # 15 elements: 4 draws, the last one's fourth quarter unused
     th.manual_seed(7)
-    draws = th.empty(4, dtype=th.int64).random_().tolist()
+    seed = int(th.randint(0, 2**63 - 1, (), dtype=th.int64))  # one draw of torch's generator seeds NumPy's
+    draws = [int(v) for v in np.random.PCG64DXSM(seed).random_raw(4)]
     threshold = round(p * LEVELS)  # 3277
     expected = []
     for value in draws:
@@ -30,7 +32,7 @@ def test_the_mask_keeps_each_element_with_the_quantised_probability() -> None:
     mask = keep_mask((n,), p)
     keep = 1 - round(p * LEVELS) / LEVELS  # 0.899994
     tolerance = 4 * (keep * (1 - keep) / (n / 4)) ** 0.5
-    # Every quarter of the 64-bit draws (the top one has no sign bit of its own) keeps at the same rate.
+    # Every quarter of the 64-bit draws keeps at the same rate.
     for quarter in range(4):
         assert abs(mask[quarter::4].float().mean().item() - keep) < tolerance
     assert keep_mask((1000,), 0.0).all()
@@ -78,6 +80,9 @@ def test_the_same_seed_gives_the_same_mask(p: float) -> None:
     first = keep_mask((17, 9), p)
     th.manual_seed(5)
     assert th.equal(first, keep_mask((17, 9), p))
+    assert not th.equal(first, keep_mask((17, 9), p))  # each mask draws its seed from torch's generator
+    # Off the CPU the draws are the device generator's (here the meta device's, which has no values).
+    assert keep_mask((17, 9), p, "meta").device.type == "meta"
 
 
 @pytest.mark.parametrize("dtype", [th.bfloat16, th.float32, th.float64])

@@ -4,9 +4,10 @@ training step drawing dropout masks there.
 On a CPU, ``torch.nn.functional.dropout`` draws its mask with ``bernoulli_``, one draw from the generator per
 element: 38-52 ms for the ``(160, 84, 512)`` activations of Prompt-DT's feed-forward layers at the reference's
 sizes, where the matmuls around them take a few ms. The generator is the cost, not the arithmetic. One 64-bit
-draw (``random_`` on ``int64``) holds four 16-bit integers; each has 15 random bits once its top bit is
-cleared, and each becomes one element's keep bit by comparing it with ``round(p * 2**15)``. That takes a
-quarter of the draws: 10.5 ms for that mask.
+draw holds four 16-bit integers; each has 15 random bits once its top bit is cleared, and each becomes one
+element's keep bit by comparing it with ``round(p * 2**15)``. That takes a quarter of the draws, and on a CPU
+the draws come from NumPy's ``PCG64DXSM``, about 4x as fast per 64 bits as torch's generator there
+(:func:`_random_levels`).
 
 The mask is applied as an integer ``and`` on the bits of the activations (:func:`keep_bits`), not as a
 multiplication by a boolean or floating mask: on a CPU, converting a boolean mask and multiplying bfloat16 tensors
@@ -24,6 +25,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
+import numpy as np
 import torch as th
 from torch import nn
 
@@ -46,12 +48,22 @@ def keep_mask(shape: th.Size | tuple[int, ...], p: float, device: th.device | st
 
 
 def _random_levels(shape: th.Size | tuple[int, ...], device: th.device | str) -> th.Tensor:
-    """``int16`` values uniform in ``[0, 2**15)``, four from each 64-bit draw of the default generator."""
+    """``int16`` values uniform in ``[0, 2**15)``, four from each 64-bit draw.
+
+    On a CPU the draws are NumPy's ``PCG64DXSM``, seeded by one draw of torch's default generator (so
+    ``torch.manual_seed`` and torch's saved generator state decide them, as they decide torch's own dropout):
+    it gives 64 bits in about a quarter of the time of torch's ``random_``, which is the Mersenne Twister
+    (``benchmarks/RESULTS.md``). Elsewhere they are the device generator's ``random_``.
+    """
     n = math.prod(shape)
-    bits = th.empty((n + 3) // 4, dtype=th.int64, device=device).random_()  # 63 random bits in each
+    words = (n + 3) // 4
+    if th.device(device).type == "cpu":
+        seed = int(th.randint(0, 2**63 - 1, (), dtype=th.int64))
+        bits = th.from_numpy(np.random.PCG64DXSM(seed).random_raw(words).view(np.int64))
+    else:
+        bits = th.empty(words, dtype=th.int64, device=device).random_()  # 63 random bits in each
     sixteen = bits.view(th.int16)[:n].view(shape)
-    # Each 16-bit quarter's low 15 bits are random (the top quarter's sign bit is always 0, the others' are
-    # random): keep those 15, as a value uniform in [0, 2**15).
+    # Each 16-bit quarter's low 15 bits are random: keep those 15, as a value uniform in [0, 2**15).
     return sixteen.bitwise_and_(LEVELS - 1)
 
 

@@ -3,8 +3,9 @@
 The model (mxu34/prompt-dt's ``PromptDecisionTransformer``, built from ``torch.nn`` transformer layers): each step
 is three tokens, return-to-go, state and action, each a linear embedding plus a learned timestep embedding; the
 prompt's steps are tokens of the same layout with embeddings of their own, prepended to the sequence; a causal
-pre-norm transformer (GPT-2's layout: 3 layers, 1 head, width 128, inner 512, ReLU, dropout 0.1; on a CPU the
-embedding and layer dropouts are :class:`~sb3_dora.promptdt.dropout.CpuDropout`'s, 0.100006) reads them, and the
+pre-norm transformer (GPT-2's layout: 3 layers, 1 head, width 128, inner 512, ReLU, dropout 0.1; on a CPU in
+training the dropouts are :mod:`~sb3_dora.promptdt.dropout`'s, 0.100006, and the layers
+:class:`~sb3_dora.promptdt.layers.CpuTransformerEncoderLayer`'s) reads them, and the
 action of step t is predicted (tanh) from the output at step t's state token.
 
 ``predict`` follows sb3-contrib RecurrentPPO's contract: ``state`` holds each episode's last steps (states,

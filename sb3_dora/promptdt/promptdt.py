@@ -20,9 +20,11 @@ episode); its prompt is 5 steps, ours ``prompt_len`` = 8; a sequence cut by its 
 episode's earlier steps in front instead of padding (online, the context is always the last ``K`` steps); and
 since SB3's ``predict`` receives no reward, the
 return-to-go falls by a reward model's estimate ``r(s, a, s')``, trained on the same data alongside the
-transformer (MSE, Adam 1e-3), instead of the env's reward. On a CPU, the embedding and layer dropouts draw their
-masks with :class:`~sb3_dora.promptdt.dropout.CpuDropout` (a drop probability of ``round(0.1 * 2**15) / 2**15``
-= 0.100006, from a quarter of the random draws); the attention weights' dropout is torch's.
+transformer (MSE, Adam 1e-3), instead of the env's reward. On a CPU in training, every dropout (embeddings,
+attention weights, layers) draws its mask with :mod:`sb3_dora.promptdt.dropout` (a drop probability of
+``round(0.1 * 2**15) / 2**15`` = 0.100006, from a quarter of the random draws, NumPy's generator seeded by
+torch's) and applies it as an integer pass; the layers' training pass is
+:class:`~sb3_dora.promptdt.layers.CpuTransformerEncoderLayer`'s (the same function, fewer passes over memory).
 """
 
 from __future__ import annotations
