@@ -6,7 +6,7 @@ element: 38-52 ms for the ``(160, 84, 512)`` activations of Prompt-DT's feed-for
 sizes, where the matmuls around them take a few ms. The generator is the cost, not the arithmetic. One 64-bit
 draw holds four 16-bit integers; each has 15 random bits once its top bit is cleared, and each becomes one
 element's keep bit by comparing it with ``round(p * 2**15)``. That takes a quarter of the draws, and on a CPU
-the draws come from NumPy's ``PCG64DXSM``, about 4x as fast per 64 bits as torch's generator there
+the draws come from NumPy's ``PCG64DXSM``, 2-4x as fast per 64 bits as torch's generator there
 (:func:`_random_levels`).
 
 The mask is applied as an integer ``and`` on the bits of the activations (:func:`keep_bits`), not as a
@@ -52,7 +52,7 @@ def _random_levels(shape: th.Size | tuple[int, ...], device: th.device | str) ->
 
     On a CPU the draws are NumPy's ``PCG64DXSM``, seeded by one draw of torch's default generator (so
     ``torch.manual_seed`` and torch's saved generator state decide them, as they decide torch's own dropout):
-    it gives 64 bits in about a quarter of the time of torch's ``random_``, which is the Mersenne Twister
+    it gives 64 bits in a half to a quarter of the time of torch's ``random_``, which is the Mersenne Twister
     (``benchmarks/RESULTS.md``). Elsewhere they are the device generator's ``random_``.
     """
     n = math.prod(shape)
