@@ -3,8 +3,8 @@
 At the CQL step's shapes (2 critics x 7936 rows x 256 units: 256 states x (1 + 3 x 10) actions), each pass
 over an activation is a pass over 8 MB (bfloat16). This times, in milliseconds per call, the kernels that
 ``EnsembleCritic``'s fused passes use against the ones autograd would: ``relu`` and its backward as float
-kernels and as integer kernels on the same bits (``_relu_`` and ``_relu_backward_`` of
-``sb3_dora.dora.policies``; the backward into a new tensor, as autograd's, and in place), the bias gradient's
+kernels and as integer kernels on the same bits (``relu_`` and ``relu_backward_`` of
+``sb3_dora.bits``; the backward into a new tensor, as autograd's, and in place), the bias gradient's
 reduction, a plain copy for scale; one Adam step of the paper-size critics' parameters, foreach against
 fused; and single matmuls at the shapes of a DORA update (the critics' CQL pass, the actor's and the critics'
 256- and 512-row passes, the GRU encoder's input projection and recurrent step), where bfloat16's fixed cost per
@@ -21,7 +21,8 @@ import time
 
 import torch as th
 
-from sb3_dora.dora.policies import _SIGNED_VIEWS, EnsembleCritic, _relu_, _relu_backward_
+from sb3_dora.bits import SIGNED_VIEWS, relu_, relu_backward_
+from sb3_dora.dora.policies import EnsembleCritic
 
 
 def per_call_ms(fn, calls: int) -> float:
@@ -56,16 +57,16 @@ def main() -> None:
         h = th.randn(2, 7936, 256, dtype=dtype).relu_()  # a saved relu output
         g = th.randn(2, 7936, 256, dtype=dtype)  # a gradient
         x, y = g.clone(), g.clone()
-        bits = _SIGNED_VIEWS[dtype]
+        bits = SIGNED_VIEWS[dtype]
         kernels = {
             "relu (autograd's forward)": lambda g=g: th.relu(g),
             "relu_ in place, float kernel": lambda x=x: x.relu_(),
-            "relu in place, integer clamp (ours)": lambda x=x: _relu_(x),
+            "relu in place, integer clamp (ours)": lambda x=x: relu_(x),
             "threshold_backward, float (autograd's)": lambda g=g, h=h: th.ops.aten.threshold_backward(g, h, 0),
             "threshold_backward, integer views": lambda g=g, h=h, bits=bits: th.ops.aten.threshold_backward(
                 g.view(bits), h.view(bits), 0
             ),
-            "threshold_backward, integer, in place (ours)": lambda y=y, h=h: _relu_backward_(y, h),
+            "threshold_backward, integer, in place (ours)": lambda y=y, h=h: relu_backward_(y, h),
             "bias gradient: sum over the rows": lambda g=g: g.sum(1, keepdim=True),
             "copy (for scale)": lambda g=g: g.clone(),
         }

@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 import torch as th
 
+from sb3_dora.bits import SIGNED_VIEWS
 from sb3_dora.promptdt import dropout
-from sb3_dora.promptdt.dropout import BIT_VIEWS, LEVELS, CpuDropout, keep_bits, keep_mask, mask_bits
+from sb3_dora.promptdt.dropout import LEVELS, CpuDropout, keep_bits, keep_mask, mask_bits
 
 
 def test_the_mask_is_four_fifteen_bit_levels_per_64_bit_draw_by_hand() -> None:
@@ -92,12 +93,12 @@ def test_keep_bits_are_the_masks_elements_as_all_ones_or_zeros(dtype: th.dtype, 
     mask = keep_mask((37, 5), p)
     th.manual_seed(11)
     bits = keep_bits((37, 5), p, dtype)
-    assert bits.dtype == BIT_VIEWS[dtype] and bits.shape == (37, 5)
+    assert bits.dtype == SIGNED_VIEWS[dtype] and bits.shape == (37, 5)
     assert th.equal(bits, th.where(mask, -1, 0).to(bits.dtype))  # -1: every bit set
     x = th.randn(37, 5, dtype=dtype)
     masked = mask_bits(x, bits)
     assert th.equal(masked[mask], x[mask])
-    assert masked[~mask].view(BIT_VIEWS[dtype]).eq(0).all()  # +0.0, also where x was negative
+    assert masked[~mask].view(SIGNED_VIEWS[dtype]).eq(0).all()  # +0.0, also where x was negative
 
 
 def test_the_threshold_is_exact_at_the_edges_of_the_levels(monkeypatch: pytest.MonkeyPatch) -> None:

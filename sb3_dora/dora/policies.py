@@ -23,6 +23,7 @@ from stable_baselines3.common.utils import is_vectorized_observation
 from torch import nn
 from torch.nn import functional as F
 
+from sb3_dora.bits import relu_, relu_backward_
 from sb3_dora.encoders.base import ContextEncoder, resolve_encoder_class
 from sb3_dora.encoders.dora import DoraEncoder
 
@@ -63,47 +64,14 @@ class EnsembleLinear(nn.Module):
         return th.baddbmm(self.bias, x, self.weight)
 
 
-#: Integer views of the floating dtypes whose sign bit is the integer's: ``relu`` and its backward as integer
-#: kernels on CPUs (see :func:`_relu_` and :func:`_relu_backward_`).
-_SIGNED_VIEWS = {th.bfloat16: th.int16, th.float16: th.int16, th.float32: th.int32, th.float64: th.int64}
-
-
-def _relu_(x: th.Tensor) -> th.Tensor:
-    """``relu`` in place. On a CPU, as an integer clamp of the same bits: a float is negative exactly where its
-    bits, read as a signed integer, are, and ``+0.0`` is the integer 0. In bfloat16 this runs several times faster
-    than ``relu_``, which converts every element to float32 and back (``benchmarks/critic_kernels.py``). The one
-    difference from ``relu``: a NaN with its sign bit set becomes 0. Elsewhere (GPUs), ``relu_`` itself."""
-    if x.device.type != "cpu":
-        return x.relu_()
-    x.view(_SIGNED_VIEWS[x.dtype]).clamp_min_(0)
-    return x
-
-
-def _relu_backward_(grad: th.Tensor, output: th.Tensor) -> th.Tensor:
-    """``relu``'s backward from its output, as autograd's ``threshold_backward``, written in place into ``grad``
-    (which the caller owns): the pass then writes back the lines it has just read instead of fresh memory, 1.2-1.7x
-    as fast on a CPU at the CQL step's 8 MB activations (``benchmarks/critic_kernels.py``). On a CPU it runs
-    on the integer views of the same bits (``output`` is ``+0.0`` or positive, so ``output <= 0`` is the
-    integer's), faster than the bfloat16 kernel, which converts every element to float32 and back.
-
-    :return: ``grad``, zeroed where ``output`` is
-    """
-    bits, output_bits = grad, output
-    if grad.device.type == "cpu":
-        signed = _SIGNED_VIEWS[grad.dtype]
-        bits, output_bits = grad.view(signed), output.view(signed)
-    th.ops.aten.threshold_backward.grad_input(bits, output_bits, 0, grad_input=bits)
-    return grad
-
-
 class _EnsembleReLUNetwork(th.autograd.Function):
     """The fused critics' forward and backward passes, layer by layer as autograd would run them on ``baddbmm``
     and ``relu`` (the same kernels, so the same values bit for bit), with two changes that matter in bfloat16 on a
     CPU, where the elementwise passes over the ``(n, 7936, 256)`` activations cost as much as the matmuls:
 
-    - ``relu`` runs in place on the matmul's output, on a CPU as an integer clamp (:func:`_relu_`);
+    - ``relu`` runs in place on the matmul's output, on a CPU as an integer clamp (:func:`relu_`);
     - its backward, ``threshold_backward``, runs in place on the gradient (which this backward made), on a CPU on
-      the integer views of the gradient and the saved output (:func:`_relu_backward_`): the same bits, faster.
+      the integer views of the gradient and the saved output (:func:`relu_backward_`): the same bits, faster.
 
     Inputs are the network's input ``(n, B, in)`` then each layer's weight ``(n, in, out)`` and bias
     ``(n, 1, out)``, already in the compute dtype; the gradients go back in that dtype (autocast's casts return
@@ -117,7 +85,7 @@ class _EnsembleReLUNetwork(th.autograd.Function):
         for i, (weight, bias) in enumerate(zip(weights, biases, strict=True)):
             out = th.baddbmm(bias, inputs[-1], weight)
             if i < len(weights) - 1:
-                inputs.append(_relu_(out))
+                inputs.append(relu_(out))
         ctx.save_for_backward(*inputs, *weights)
         return out
 
@@ -135,7 +103,7 @@ class _EnsembleReLUNetwork(th.autograd.Function):
         grads: list[th.Tensor | None] = [None] * (1 + 2 * n_layers)
         for i in reversed(range(n_layers)):
             if i < n_layers - 1:  # through the relu that made the next layer's input
-                grad = _relu_backward_(grad, inputs[i + 1])  # grad: this backward's own
+                grad = relu_backward_(grad, inputs[i + 1])  # grad: this backward's own
             if needs[1 + 2 * i]:
                 grads[1 + 2 * i] = th.bmm(inputs[i].transpose(1, 2), grad)
             if needs[2 + 2 * i]:

@@ -29,6 +29,8 @@ import numpy as np
 import torch as th
 from torch import nn
 
+from sb3_dora.bits import SIGNED_VIEWS
+
 #: The keep bits' resolution: 15 random bits per element.
 LEVELS = 1 << 15
 
@@ -67,10 +69,6 @@ def _random_levels(shape: th.Size | tuple[int, ...], device: th.device | str) ->
     return sixteen.bitwise_and_(LEVELS - 1)
 
 
-#: The integer dtype of each floating dtype's size: the bits that :func:`keep_bits` masks.
-BIT_VIEWS = {th.bfloat16: th.int16, th.float16: th.int16, th.float32: th.int32, th.float64: th.int64}
-
-
 def keep_bits(
     shape: th.Size | tuple[int, ...], p: float, dtype: th.dtype = th.float32, device: th.device | str = "cpu"
 ) -> th.Tensor:
@@ -80,22 +78,22 @@ def keep_bits(
 
     :param shape: the mask's shape
     :param p: the drop probability, in ``[0, 1]``
-    :param dtype: the floating dtype of the tensors it masks (its integer view, :data:`BIT_VIEWS`, is the mask's)
+    :param dtype: the floating dtype of the tensors it masks (its integer view, :data:`SIGNED_VIEWS`, is the mask's)
     :param device: where the mask is drawn
     """
     threshold = round(p * LEVELS)
     if threshold >= LEVELS:
-        return th.zeros(shape, dtype=BIT_VIEWS[dtype], device=device)
+        return th.zeros(shape, dtype=SIGNED_VIEWS[dtype], device=device)
     # (threshold - 1 - level) is negative exactly where level >= threshold (kept); in [-2**15, 2**15 - 2], so
     # it fits int16, and its arithmetic shift by 15 is -1 there and 0 elsewhere.
     levels = _random_levels(shape, device)
     bits = levels.neg_().add_(threshold - 1).bitwise_right_shift_(15)
-    return bits.to(BIT_VIEWS[dtype])  # sign-extended: -1 stays all ones
+    return bits.to(SIGNED_VIEWS[dtype])  # sign-extended: -1 stays all ones
 
 
 def mask_bits(x: th.Tensor, bits: th.Tensor) -> th.Tensor:
     """``x`` where ``bits`` (:func:`keep_bits`) are ones, ``+0.0`` where they are zeros, in a new tensor."""
-    view = BIT_VIEWS[x.dtype]
+    view = SIGNED_VIEWS[x.dtype]
     return th.bitwise_and(x.contiguous().view(view), bits).view(x.dtype)
 
 
@@ -109,7 +107,7 @@ class _KeepBits(th.autograd.Function):
         ctx.scale = scale
         if inplace:
             ctx.mark_dirty(x)
-            x.view(BIT_VIEWS[x.dtype]).bitwise_and_(bits)
+            x.view(SIGNED_VIEWS[x.dtype]).bitwise_and_(bits)
             return x.mul_(scale)
         return mask_bits(x, bits).mul_(scale)
 
@@ -117,6 +115,18 @@ class _KeepBits(th.autograd.Function):
     def backward(ctx: Any, grad: th.Tensor) -> tuple[th.Tensor | None, ...]:
         (bits,) = ctx.saved_tensors
         return mask_bits(grad, bits).mul_(ctx.scale), None, None, None
+
+
+def apply_keep_bits(x: th.Tensor, bits: th.Tensor, scale: float, inplace: bool = False) -> th.Tensor:
+    """Dropout with a drawn mask: ``x``'s kept elements (``bits``, :func:`keep_bits`) times ``scale``, zeros
+    elsewhere, differentiable (the gradient is masked and scaled the same way).
+
+    :param x: the activations
+    :param bits: :func:`keep_bits` of ``x``'s shape and dtype
+    :param scale: the kept elements' factor, :func:`dropout_scale`
+    :param inplace: write the result into ``x``
+    """
+    return _KeepBits.apply(x, bits, scale, inplace)
 
 
 def dropout_scale(p: float) -> float:
@@ -133,9 +143,9 @@ class CpuDropout(nn.Dropout):
     """
 
     def forward(self, x: th.Tensor) -> th.Tensor:
-        if not self.training or self.p == 0 or x.device.type != "cpu" or x.dtype not in BIT_VIEWS:
+        if not self.training or self.p == 0 or x.device.type != "cpu" or x.dtype not in SIGNED_VIEWS:
             return super().forward(x)
         if self.p == 1:
             return x.mul_(0) if self.inplace else x * 0
         bits = keep_bits(x.shape, self.p, x.dtype, x.device)
-        return _KeepBits.apply(x, bits, dropout_scale(self.p), self.inplace)
+        return apply_keep_bits(x, bits, dropout_scale(self.p), self.inplace)

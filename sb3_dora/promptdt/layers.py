@@ -26,7 +26,8 @@ import torch as th
 import torch.nn.functional as F
 from torch import nn
 
-from sb3_dora.promptdt.dropout import BIT_VIEWS, _KeepBits, dropout_scale, keep_bits
+from sb3_dora.bits import SIGNED_VIEWS, relu_, relu_backward_
+from sb3_dora.promptdt.dropout import apply_keep_bits, dropout_scale, keep_bits
 
 
 def _compute_dtype(x: th.Tensor) -> th.dtype:
@@ -56,11 +57,9 @@ class _FeedForward(th.autograd.Function):
         bits: th.Tensor | None,
         scale: float,
     ) -> th.Tensor:
-        hidden = th.addmm(b1, x, w1.t())
-        view = hidden.view(BIT_VIEWS[hidden.dtype])
-        view.clamp_min_(0)  # relu on the bits: a float is negative exactly where its signed integer is
+        hidden = relu_(th.addmm(b1, x, w1.t()))
         if bits is not None:
-            view.bitwise_and_(bits)
+            hidden.view(SIGNED_VIEWS[hidden.dtype]).bitwise_and_(bits)
         ctx.save_for_backward(x, w1, w2, hidden)
         ctx.scale = scale
         return th.addmm(b2, hidden, w2.t(), alpha=scale)
@@ -75,8 +74,7 @@ class _FeedForward(th.autograd.Function):
         grad_w2 = th.addmm(w2, grad.t(), hidden, beta=0, alpha=scale)  # beta = 0: w2 only gives the shape
         grad_b2 = grad.sum(0)
         grad_hidden = th.mm(grad, w2)  # the gradient of the masked output, before its scale
-        view, hidden_view = grad_hidden.view(BIT_VIEWS[grad.dtype]), hidden.view(BIT_VIEWS[grad.dtype])
-        th.ops.aten.threshold_backward.grad_input(view, hidden_view, 0, grad_input=view)
+        relu_backward_(grad_hidden, hidden)  # in place; hidden is 0 where dropped or not positive
         grad_w1 = th.addmm(w1, grad_hidden.t(), x, beta=0, alpha=scale)
         grad_b1 = grad_hidden.sum(0).mul_(scale)
         grad_x = th.addmm(x, grad_hidden, w1, beta=0, alpha=scale) if ctx.needs_input_grad[0] else None
@@ -96,7 +94,7 @@ class CpuTransformerEncoderLayer(nn.TransformerEncoderLayer):
             raise ValueError("CpuTransformerEncoderLayer needs activation='relu' and batch_first=True.")
 
     def _cpu_training(self, x: th.Tensor) -> bool:
-        return self.training and x.device.type == "cpu" and _compute_dtype(x) in BIT_VIEWS
+        return self.training and x.device.type == "cpu" and _compute_dtype(x) in SIGNED_VIEWS
 
     def _ff_block(self, x: th.Tensor) -> th.Tensor:
         if not self._cpu_training(x):
@@ -142,7 +140,7 @@ class CpuTransformerEncoderLayer(nn.TransformerEncoderLayer):
         p = attention.dropout
         if p > 0:
             bits = keep_bits(weights.shape, p, weights.dtype)
-            weights = _KeepBits.apply(weights, bits, dropout_scale(p), False)
+            weights = apply_keep_bits(weights, bits, dropout_scale(p))
         out = th.bmm(weights.to(v.dtype), v)
         out = out.view(batch, heads, length, size).transpose(1, 2).reshape(batch, length, width)
         return self.dropout1(attention.out_proj(out))
