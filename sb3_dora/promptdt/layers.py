@@ -1,7 +1,8 @@
 """Prompt-DT's transformer layer, with a faster training pass on CPUs.
 
 :class:`CpuTransformerEncoderLayer` is ``nn.TransformerEncoderLayer`` (the same parameters, state dict and
-evaluation path). In training on a CPU, its two blocks run differently, with the same values up to rounding:
+evaluation path). In training on a CPU, its two blocks run differently, with the same values up to rounding (and two edge
+cases of the integer kernels: a NaN with its sign bit set leaves the ReLU as 0, and a dropped NaN as ``+0.0``):
 
 - The feed-forward block, ``linear2(dropout(relu(linear1(x))))``, is one autograd function
   (:class:`_FeedForward`). Its ReLU and its dropout mask are integer passes over the bits of the ``(N, inner)``
@@ -41,8 +42,8 @@ def _compute_dtype(x: th.Tensor) -> th.dtype:
 class _FeedForward(th.autograd.Function):
     """``linear2(dropout(relu(linear1(x))))`` on 2-D ``x`` with the dropout's kept ``bits`` and ``scale``.
 
-    Saved for the backward pass: ``x``, the weights and the masked ReLU output ``m``. ``m`` is positive exactly
-    where an element was kept and its pre-activation positive, so it alone gives the gradient's mask.
+    Saved for the backward pass: ``x``, the weights and the masked ReLU output ``hidden``, which is positive
+    exactly where an element was kept and its pre-activation positive, so it alone gives the gradient's mask.
     Inputs and weights are already in the compute dtype; the gradients go back in it.
     """
 
