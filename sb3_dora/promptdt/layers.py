@@ -1,8 +1,9 @@
 """Prompt-DT's transformer layer, with a faster training pass on CPUs.
 
 :class:`CpuTransformerEncoderLayer` is ``nn.TransformerEncoderLayer`` (the same parameters, state dict and
-evaluation path). In training on a CPU, its two blocks run differently, with the same values up to rounding (and two edge
-cases of the integer kernels: a NaN with its sign bit set leaves the ReLU as 0, and a dropped NaN as ``+0.0``):
+evaluation path). In training on a CPU, its two blocks run differently, with the same values up to rounding
+(and two edge cases of the integer kernels: a NaN with its sign bit set leaves the ReLU as 0, a dropped NaN as
+``+0.0``):
 
 - The feed-forward block, ``linear2(dropout(relu(linear1(x))))``, is one autograd function
   (:class:`_FeedForward`). Its ReLU and its dropout mask are integer passes over the bits of the ``(N, inner)``
