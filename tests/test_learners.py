@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -155,8 +156,10 @@ def test_bad_learners_and_their_kwargs_are_named(random_collected: Path) -> None
 # -------------------------------------------------------------------------------------------------- COMBO
 
 
-def test_the_dynamics_ensemble_fits_a_linear_system() -> None:
-    # Delta s = A s + B a, r = c . s, no noise: the elites' mean prediction must be close to the truth.
+@pytest.mark.parametrize("bfloat16", [False, True])
+def test_the_dynamics_ensemble_fits_a_linear_system(bfloat16: bool) -> None:
+    # Delta s = A s + B a, r = c . s, no noise: the elites' mean prediction must be close to the truth, also with
+    # the training loss's forward pass in bfloat16 (COMBO with precision="bfloat16").
     gen = np.random.default_rng(0)
     s, a = gen.normal(size=(3000, 3)), gen.uniform(-1, 1, size=(3000, 2))
     A, B, c = gen.normal(size=(3, 3)) * 0.3, gen.normal(size=(2, 3)) * 0.3, gen.normal(size=3)
@@ -165,7 +168,8 @@ def test_the_dynamics_ensemble_fits_a_linear_system() -> None:
     targets = th.as_tensor(np.concatenate([delta, r[:, None]], axis=1), dtype=th.float32)
     th.manual_seed(0)
     ensemble = GaussianEnsemble(5, 4, n_members=3, n_elites=2, hidden=(64, 64), weight_decays=(0.0, 0.0, 0.0))
-    result = ensemble.fit(inputs, targets, np.random.default_rng(1), batch_size=128, max_epochs=60)
+    autocast = partial(th.autocast, "cpu", dtype=th.bfloat16, enabled=bfloat16)
+    result = ensemble.fit(inputs, targets, np.random.default_rng(1), batch_size=128, max_epochs=60, autocast=autocast)
     assert bool(ensemble.trained) and len(set(ensemble.elites.tolist())) == 2
     assert result["holdout_mse"] < 0.02 * float(targets.var(dim=0).mean())  # the targets' variance is about 1
     test = th.as_tensor(np.concatenate([gen.normal(size=(200, 3)), gen.uniform(-1, 1, (200, 2))], 1), dtype=th.float32)
@@ -178,6 +182,38 @@ def test_the_dynamics_ensemble_fits_a_linear_system() -> None:
     )
     mean = ensemble(test)[0][ensemble.elites].mean(dim=0)
     assert float((mean - truth).square().mean().detach()) < 0.05
+
+
+def test_a_dynamics_sample_is_the_full_ensembles_sample_with_the_same_draws() -> None:
+    th.manual_seed(0)
+    ensemble = GaussianEnsemble(6, 4, n_members=5, n_elites=3, hidden=(16, 16), weight_decays=(0.0, 0.0, 0.0))
+    ensemble.input_mean.normal_()
+    ensemble.input_std.uniform_(0.5, 2.0)
+    ensemble.elites.copy_(th.tensor([4, 0, 2]))
+    inputs = th.randn(500, 6)
+    sample = ensemble.sample(inputs, th.Generator().manual_seed(3))
+    # By hand: every member's Gaussian, then the draws in the same order: noise for every member, then each
+    # input's elite.
+    generator = th.Generator().manual_seed(3)
+    with th.no_grad():
+        mean, logvar = ensemble(inputs)
+    noise = th.randn(mean.shape, generator=generator)
+    members = ensemble.elites[th.randint(3, (500,), generator=generator)]
+    assert set(members.tolist()) == {0, 2, 4}
+    rows = th.arange(500)
+    assert th.equal(sample, mean[members, rows] + noise[members, rows] * th.exp(0.5 * logvar[members, rows]))
+
+
+def test_under_autocast_the_dynamics_output_layer_stays_float32() -> None:
+    ensemble = GaussianEnsemble(3, 2, n_members=2, n_elites=1, hidden=(8,), weight_decays=(0.0, 0.0))
+    with th.no_grad():
+        ensemble.layers[-1].weight.zero_()
+        ensemble.layers[-1].bias.fill_(1 + 2**-12)  # not a bfloat16 (8 bits of mantissa): rounds to 1.0 there
+    with th.autocast("cpu", dtype=th.bfloat16):
+        mean, _ = ensemble(th.randn(4, 3))
+        sampled_mean, _ = ensemble._members_forward(th.randn(4, 3), th.tensor([0, 1, 1, 0]))
+    assert mean.dtype == sampled_mean.dtype == th.float32
+    assert (mean == 1 + 2**-12).all() and (sampled_mean == 1 + 2**-12).all()
 
 
 @pytest.fixture(scope="module")

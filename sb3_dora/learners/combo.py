@@ -4,7 +4,9 @@ model-generated transitions, with OfflineRL-Kit's defaults (``offlinerlkit/polic
 
 - A z-conditioned dynamics ensemble (:class:`~sb3_dora.learners.dynamics.GaussianEnsemble`, 7 members, 5 elites)
   is trained once per model at the start of the offline stage, on every labelled transition ``(s, z, a) ->
-  (s' - s, r)``, and saved with the model (a resumed training does not retrain it).
+  (s' - s, r)``, and saved with the model (a resumed training does not retrain it). With
+  ``precision="bfloat16"`` its training loss's forward pass runs in autocast (the output layer and the holdout
+  errors in float32); the rollouts run in float32.
 - Every ``rollout_freq`` steps, ``rollout_length``-step rollouts of the current policy start from
   ``rollout_batch_size`` real states, each holding its start transition's ``z`` (the task does not change within
   a few steps, and a new ``z`` would need an imagined window), ended by the family's termination function
@@ -131,6 +133,7 @@ class COMBO(OfflineLearner):
             batch_size=self.dynamics_batch_size,
             lr=self.dynamics_lr,
             max_epochs=self.dynamics_max_epochs,
+            autocast=model._autocast,
         )
         model.logger.record("dynamics/epochs", result["epochs"])
         model.logger.record("dynamics/holdout_mse", result["holdout_mse"])

@@ -9,11 +9,20 @@ member restored to its best epoch, and the 5 best members kept as elites. A samp
 
 The input has the transition's ``z`` besides ``(s, a)``: one model of ten tasks' dynamics would otherwise average
 them (BASELINES.md 5); the rollouts hold the start transition's ``z`` fixed.
+
+Two things the reference does not do, neither of which changes a value beyond rounding:
+
+- :meth:`GaussianEnsemble.sample` runs each input through its drawn elite alone, not through every member (the
+  reference computes all 7 and keeps one); the random draws are the same as for the full computation.
+- Under ``torch.autocast`` (``DORA(precision="bfloat16")``: COMBO fits the model and rolls it out in autocast)
+  the hidden layers' matmuls run in bfloat16 and the output layer in float32, so the predicted means and
+  log-variances keep float32's precision (a bfloat16 output would round ``Delta s`` to 3 significant digits).
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from contextlib import AbstractContextManager, nullcontext
 from itertools import pairwise
 
 import numpy as np
@@ -69,9 +78,39 @@ class GaussianEnsemble(nn.Module):
             x = x.unsqueeze(0).expand(self.n_members, -1, -1)
         for layer in self.layers[:-1]:
             x = F.silu(layer(x))
-        mean, logvar = self.layers[-1](x).float().chunk(2, dim=-1)
+        last = self.layers[-1]
+        with (
+            th.autocast(x.device.type, enabled=False) if th.amp.is_autocast_available(x.device.type) else nullcontext()
+        ):
+            return self._bounded(th.baddbmm(last.bias, x.float(), last.weight))
+
+    def _bounded(self, out: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        """The output layer's values as the mean and the soft-bounded log-variance."""
+        mean, logvar = out.chunk(2, dim=-1)
         logvar = self.max_logvar - F.softplus(self.max_logvar - logvar)
         return mean, self.min_logvar + F.softplus(logvar - self.min_logvar)
+
+    def _members_forward(self, inputs: th.Tensor, members: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        """:meth:`forward`'s mean and log-variance of member ``members[i]`` for each input ``i``, ``(B, out_dim)``
+        each, computed for that member alone (the inputs grouped by member)."""
+        order = th.argsort(members, stable=True)
+        counts = th.bincount(members, minlength=self.n_members).tolist()  # one read-back per call
+        x = ((inputs - self.input_mean) / self.input_std)[order]
+        outputs = []
+        for member, rows in zip(range(self.n_members), x.split(counts), strict=True):
+            if not len(rows):
+                continue
+            h = rows
+            for layer in self.layers[:-1]:
+                h = F.silu(th.addmm(layer.bias[member, 0], h, layer.weight[member]))
+            last = self.layers[-1]
+            device = h.device.type
+            with th.autocast(device, enabled=False) if th.amp.is_autocast_available(device) else nullcontext():
+                outputs.append(th.addmm(last.bias[member, 0], h.float(), last.weight[member]))
+        out = outputs[0].new_empty(len(inputs), outputs[0].shape[-1])
+        out[order] = th.cat(outputs)
+        mean, logvar = self._bounded(out.unsqueeze(0))
+        return mean[0], logvar[0]
 
     def loss(self, inputs: th.Tensor, targets: th.Tensor) -> th.Tensor:
         """The training loss: Gaussian NLL summed over members, weight decay, and the log-variance bounds' term.
@@ -102,6 +141,7 @@ class GaussianEnsemble(nn.Module):
         max_holdout: int = 1000,
         patience: int = 5,
         max_epochs: int | None = None,
+        autocast: Callable[[], AbstractContextManager] = nullcontext,
     ) -> dict[str, float]:
         """Train the ensemble with holdout early stopping, then keep each member's best epoch and the elites.
 
@@ -109,6 +149,8 @@ class GaussianEnsemble(nn.Module):
         :param targets: ``(N, out_dim)`` ``[Delta s, r]``
         :param rng: draws the holdout split, the bootstraps and the batches
         :param max_epochs: an upper bound of the epochs (None: until early stopping, as the reference)
+        :param autocast: the mixed-precision context of the training loss's forward pass (``DORA._autocast``);
+            the holdout errors, which decide the stopping, the best epochs and the elites, stay float32
         :return: ``epochs`` and the elites' mean ``holdout_mse``
         """
         n = len(inputs)
@@ -129,7 +171,8 @@ class GaussianEnsemble(nn.Module):
             shuffled = train[bootstraps[:, rng.permutation(len(train))]]  # (n_members, len(train))
             for start in range(0, len(train), batch_size):
                 idx = th.as_tensor(shuffled[:, start : start + batch_size], device=inputs.device)
-                loss = self.loss(inputs[idx], targets[idx])
+                with autocast():
+                    loss = self.loss(inputs[idx], targets[idx])
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 optimizer.step()
@@ -157,8 +200,10 @@ class GaussianEnsemble(nn.Module):
         :param inputs: ``(B, in_dim)``
         :return: ``(B, out_dim)``
         """
-        mean, logvar = self(inputs)
-        noise = th.randn(mean.shape, generator=generator, device=mean.device)
-        samples = mean + noise * th.exp(0.5 * logvar)
-        members = self.elites[th.randint(self.n_elites, (inputs.shape[0],), generator=generator, device=mean.device)]
-        return samples[members, th.arange(inputs.shape[0], device=mean.device)]
+        # The draws of the computation over every member (noise for each, then each input's elite), so that the
+        # samples are the same; only the drawn member's network runs.
+        shape, device = (self.n_members, inputs.shape[0], self.out_dim), inputs.device
+        noise = th.randn(shape, generator=generator, device=device)
+        members = self.elites[th.randint(self.n_elites, (inputs.shape[0],), generator=generator, device=device)]
+        mean, logvar = self._members_forward(inputs, members)
+        return mean + noise[members, th.arange(inputs.shape[0], device=device)] * th.exp(0.5 * logvar)
