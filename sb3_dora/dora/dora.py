@@ -34,6 +34,7 @@ from sb3_dora.encoders.base import resolve_encoder_class
 from sb3_dora.encoders.dora import DoraEncoder
 from sb3_dora.learners import Batch, make_learner
 from sb3_dora.offline import OfflineAlgorithm, check_precision, upload
+from sb3_dora.optim import fused_adam
 
 SelfDORA = TypeVar("SelfDORA", bound="DORA")
 
@@ -484,10 +485,8 @@ class DORA(OfflineAlgorithm):
         return labels
 
     def _adam(self, parameters: Iterable[th.Tensor], lr: float) -> th.optim.Adam:
-        """Adam with its fused kernel where the device has one (CPU, CUDA): one pass over each parameter instead
-        of a dozen (2.2x faster on the paper-size critics, ``benchmarks/critic_kernels.py``); the same update up to
-        rounding."""
-        return th.optim.Adam(parameters, lr=lr, fused=self.device.type in ("cpu", "cuda"))
+        """Adam with its fused kernel where the device has one (:func:`~sb3_dora.optim.fused_adam`)."""
+        return fused_adam(parameters, self.device, lr=lr)
 
     def _critics(self) -> tuple[Any, Any]:
         """The critic and its target as the CQL step calls them: compiled with ``torch_compile`` (once)."""

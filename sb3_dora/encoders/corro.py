@@ -37,6 +37,7 @@ from torch import nn
 
 from sb3_dora.encoders.base import ContextEncoder, masked_mean, window_transitions
 from sb3_dora.encoders.focal import transition_mlp
+from sb3_dora.optim import fused_adam
 
 if TYPE_CHECKING:
     from sb3_dora.data.dataset import MultiTaskDataset
@@ -173,7 +174,7 @@ class CorroEncoder(ContextEncoder):
         obs = self._standardise(th.as_tensor(dataset.observations, device=device))
         next_obs = self._standardise(th.as_tensor(dataset.next_observations, device=device))
         actions = self._standardise_actions(th.as_tensor(dataset.actions, device=device))
-        optimizer = th.optim.Adam(self.cvae.parameters(), lr=self.cvae_lr)
+        optimizer = fused_adam(self.cvae.parameters(), device, lr=self.cvae_lr)
         self.cvae.train(True)
         for _ in range(self.cvae_epochs):
             total, batches = 0.0, 0

@@ -31,6 +31,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from sb3_dora.dora.policies import EnsembleLinear
+from sb3_dora.optim import fused_adam
 
 
 class GaussianEnsemble(nn.Module):
@@ -161,7 +162,7 @@ class GaussianEnsemble(nn.Module):
         std = inputs[train].std(dim=0)
         self.input_std.copy_(th.where(std < 1e-12, th.ones_like(std), std))  # a constant input is left unscaled
         hold_in, hold_target = inputs[holdout], targets[holdout]
-        optimizer = th.optim.Adam(self.parameters(), lr=lr)
+        optimizer = fused_adam(self.parameters(), inputs.device, lr=lr)
         bootstraps = rng.integers(len(train), size=(self.n_members, len(train)))  # one resample per member
         best = self.holdout_errors(hold_in, hold_target)
         # Each member's layers at its best epoch (the log-variance bounds, shared, keep their last values).

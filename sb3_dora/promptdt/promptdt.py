@@ -43,6 +43,7 @@ import nonstationary_envs
 from sb3_dora.checkpoint import CHECKPOINT_EVERY_MINUTES, CHECKPOINT_EVERY_STEPS
 from sb3_dora.data.dataset import MultiTaskDataset
 from sb3_dora.offline import OfflineAlgorithm, check_precision, upload
+from sb3_dora.optim import fused_adam
 from sb3_dora.promptdt.policies import PromptDTPolicy, PromptDTState, Steps
 
 SelfPromptDT = TypeVar("SelfPromptDT", bound="PromptDT")
@@ -213,15 +214,19 @@ class PromptDT(OfflineAlgorithm):
             best = self._episodes.best_return
             self.policy.return_scale.fill_(float(self.return_scale or max(abs(best), 1.0)))
             self.policy.target_return.fill_(float(best if self.target_return is None else self.target_return))
-        self.optimizer = th.optim.AdamW(
-            self.policy.transformer.parameters(), lr=self.learning_rate, weight_decay=self.weight_decay
+        self.optimizer = fused_adam(
+            self.policy.transformer.parameters(),
+            self.device,
+            th.optim.AdamW,
+            lr=self.learning_rate,
+            weight_decay=self.weight_decay,
         )
         # Linear warm-up, counted from the model's step (a loaded model's scheduler starts at its num_timesteps).
         warmup, done = max(self.warmup_steps, 1), self.num_timesteps
         self.lr_scheduler = th.optim.lr_scheduler.LambdaLR(
             self.optimizer, lambda step: min((step + done + 1) / warmup, 1.0)
         )
-        self.reward_optimizer = th.optim.Adam(self.policy.reward_model.parameters(), lr=self.reward_lr)
+        self.reward_optimizer = fused_adam(self.policy.reward_model.parameters(), self.device, lr=self.reward_lr)
 
     def _excluded_save_params(self) -> list[str]:
         return [*super()._excluded_save_params(), "dataset", "_episodes", "_rng", "lr_scheduler"]

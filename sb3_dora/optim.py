@@ -1,0 +1,27 @@
+"""The optimizers' construction: Adam and AdamW with their fused kernels where the device has them."""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from typing import Any
+
+import torch as th
+
+
+def fused_adam(
+    parameters: Iterable[th.Tensor],
+    device: th.device | str,
+    optimizer_class: type[th.optim.Adam] | type[th.optim.AdamW] = th.optim.Adam,
+    **kwargs: Any,
+) -> th.optim.Optimizer:
+    """``optimizer_class(parameters, **kwargs)`` with ``fused=True`` on CPUs and CUDA, which have the fused kernel:
+    one pass over each parameter instead of a dozen (2.2x faster on the paper-size critics,
+    ``benchmarks/critic_kernels.py``; about a sixth of a COMBO dynamics step, ``benchmarks/RESULTS.md``). The
+    same update up to rounding, and the same state dict.
+
+    :param parameters: the parameters to optimise
+    :param device: where they are
+    :param optimizer_class: ``torch.optim.Adam`` or ``torch.optim.AdamW``
+    :param kwargs: the optimizer's other arguments (``lr``, ``weight_decay``, ...)
+    """
+    return optimizer_class(parameters, fused=th.device(device).type in ("cpu", "cuda"), **kwargs)
