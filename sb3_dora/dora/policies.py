@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from contextlib import nullcontext
 from functools import partial
 from itertools import pairwise
 from typing import Any
@@ -23,6 +22,7 @@ from stable_baselines3.common.utils import is_vectorized_observation
 from torch import nn
 from torch.nn import functional as F
 
+from sb3_dora.amp import autocast_off, compute_dtype
 from sb3_dora.bits import relu_, relu_backward_
 from sb3_dora.encoders.base import ContextEncoder, resolve_encoder_class
 from sb3_dora.encoders.dora import DoraEncoder
@@ -141,14 +141,12 @@ class EnsembleCritic(nn.Module):
         if not self.fused_relu:
             q = self.net(x)
         else:
-            device = x.device.type
-            autocast = th.amp.is_autocast_available(device) and th.is_autocast_enabled(device)
-            dtype = th.get_autocast_dtype(device) if autocast else x.dtype
+            dtype = compute_dtype(x)
             params = [
                 p.to(dtype) for layer in self.net if isinstance(layer, EnsembleLinear) for p in layer.parameters()
             ]
             # cast above, as autocast casts a baddbmm's arguments
-            with th.autocast(device, enabled=False) if autocast else nullcontext():
+            with autocast_off(x.device.type):
                 q = _EnsembleReLUNetwork.apply(x.to(dtype), *params)
         # float32 out whatever the precision of the matmuls (autocast): the losses are computed in float32
         return q.squeeze(-1).float()

@@ -14,8 +14,8 @@ Two things the reference does not do, neither of which changes a value beyond ro
 
 - :meth:`GaussianEnsemble.sample` runs each input through its drawn elite alone, not through every member (the
   reference computes all 7 and keeps one); the random draws are the same as for the full computation.
-- Under ``torch.autocast`` (``DORA(precision="bfloat16")``: COMBO fits the model and rolls it out in autocast)
-  the hidden layers' matmuls run in bfloat16 and the output layer in float32, so the predicted means and
+- Under ``torch.autocast`` (``DORA(precision="bfloat16")``: COMBO fits the model in autocast) the hidden
+  layers' matmuls run in bfloat16 and the output layer in float32, so the predicted means and
   log-variances keep float32's precision (a bfloat16 output would round ``Delta s`` to 3 significant digits).
 """
 
@@ -30,6 +30,7 @@ import torch as th
 from torch import nn
 from torch.nn import functional as F
 
+from sb3_dora.amp import autocast_off
 from sb3_dora.dora.policies import EnsembleLinear
 from sb3_dora.optim import fused_adam
 
@@ -77,19 +78,27 @@ class GaussianEnsemble(nn.Module):
         x = (inputs - self.input_mean) / self.input_std
         if x.dim() == 2:
             x = x.unsqueeze(0).expand(self.n_members, -1, -1)
+        return self._bounded(self._network(x))
+
+    def _network(self, x: th.Tensor, member: int | None = None) -> th.Tensor:
+        """The layers on standardised inputs: every member's (``x`` of ``(n_members, B, in_dim)``) or, for
+        ``member``, that member's alone (``x`` of ``(B, in_dim)``). The output layer runs in float32 (module
+        docstring). :return: the output layer's values"""
+
+        def linear(layer: EnsembleLinear, h: th.Tensor) -> th.Tensor:
+            return layer(h) if member is None else th.addmm(layer.bias[member, 0], h, layer.weight[member])
+
         for layer in self.layers[:-1]:
-            x = F.silu(layer(x))
-        last = self.layers[-1]
-        with (
-            th.autocast(x.device.type, enabled=False) if th.amp.is_autocast_available(x.device.type) else nullcontext()
-        ):
-            return self._bounded(th.baddbmm(last.bias, x.float(), last.weight))
+            x = F.silu(linear(layer, x))
+        with autocast_off(x.device.type):
+            return linear(self.layers[-1], x.float())
 
     def _bounded(self, out: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
-        """The output layer's values as the mean and the soft-bounded log-variance."""
+        """The output layer's values as the mean and the soft-bounded log-variance, each of ``out``'s shape but
+        its last dimension halved."""
         mean, logvar = out.chunk(2, dim=-1)
         logvar = self.max_logvar - F.softplus(self.max_logvar - logvar)
-        return mean, self.min_logvar + F.softplus(logvar - self.min_logvar)
+        return mean, (self.min_logvar + F.softplus(logvar - self.min_logvar)).view_as(mean)  # the bounds' (1, 1, .)
 
     def _members_forward(self, inputs: th.Tensor, members: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         """:meth:`forward`'s mean and log-variance of member ``members[i]`` for each input ``i``, ``(B, out_dim)``
@@ -97,21 +106,11 @@ class GaussianEnsemble(nn.Module):
         order = th.argsort(members, stable=True)
         counts = th.bincount(members, minlength=self.n_members).tolist()  # one read-back per call
         x = ((inputs - self.input_mean) / self.input_std)[order]
-        outputs = []
-        for member, rows in zip(range(self.n_members), x.split(counts), strict=True):
-            if not len(rows):
-                continue
-            h = rows
-            for layer in self.layers[:-1]:
-                h = F.silu(th.addmm(layer.bias[member, 0], h, layer.weight[member]))
-            last = self.layers[-1]
-            device = h.device.type
-            with th.autocast(device, enabled=False) if th.amp.is_autocast_available(device) else nullcontext():
-                outputs.append(th.addmm(last.bias[member, 0], h.float(), last.weight[member]))
-        out = outputs[0].new_empty(len(inputs), outputs[0].shape[-1])
-        out[order] = th.cat(outputs)
-        mean, logvar = self._bounded(out.unsqueeze(0))
-        return mean[0], logvar[0]
+        parts = [self._network(rows, member) for member, rows in enumerate(x.split(counts)) if len(rows)]
+        back = th.argsort(order)  # the inputs' order from the grouped one
+        # The bounds on all rows in one pass, as forward's: per-group passes round differently in the vectorised
+        # kernels' remainders (softplus, exp), and the samples would no longer equal the full ensemble's.
+        return self._bounded(th.cat(parts)[back])
 
     def loss(self, inputs: th.Tensor, targets: th.Tensor) -> th.Tensor:
         """The training loss: Gaussian NLL summed over members, weight decay, and the log-variance bounds' term.

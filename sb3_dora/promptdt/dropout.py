@@ -145,7 +145,5 @@ class CpuDropout(nn.Dropout):
     def forward(self, x: th.Tensor) -> th.Tensor:
         if not self.training or self.p == 0 or x.device.type != "cpu" or x.dtype not in SIGNED_VIEWS:
             return super().forward(x)
-        if self.p == 1:
-            return x.mul_(0) if self.inplace else x * 0
         bits = keep_bits(x.shape, self.p, x.dtype, x.device)
         return apply_keep_bits(x, bits, dropout_scale(self.p), self.inplace)

@@ -28,16 +28,9 @@ import torch as th
 import torch.nn.functional as F
 from torch import nn
 
+from sb3_dora.amp import autocast_off, compute_dtype
 from sb3_dora.bits import SIGNED_VIEWS, relu_, relu_backward_
 from sb3_dora.promptdt.dropout import apply_keep_bits, dropout_scale, keep_bits
-
-
-def _compute_dtype(x: th.Tensor) -> th.dtype:
-    """The dtype a matmul on ``x`` runs in: autocast's where it is on, else ``x``'s."""
-    device = x.device.type
-    if th.amp.is_autocast_available(device) and th.is_autocast_enabled(device):
-        return th.get_autocast_dtype(device)
-    return x.dtype
 
 
 class _FeedForward(th.autograd.Function):
@@ -96,17 +89,17 @@ class CpuTransformerEncoderLayer(nn.TransformerEncoderLayer):
             raise ValueError("CpuTransformerEncoderLayer needs activation='relu' and batch_first=True.")
 
     def _cpu_training(self, x: th.Tensor) -> bool:
-        return self.training and x.device.type == "cpu" and _compute_dtype(x) in SIGNED_VIEWS
+        return self.training and x.device.type == "cpu" and compute_dtype(x) in SIGNED_VIEWS
 
     def _ff_block(self, x: th.Tensor) -> th.Tensor:
         if not self._cpu_training(x):
             return super()._ff_block(x)
-        dtype, p = _compute_dtype(x), self.dropout.p
+        dtype, p = compute_dtype(x), self.dropout.p
         params = [self.linear1.weight, self.linear1.bias, self.linear2.weight, self.linear2.bias]
         flat = x.reshape(-1, x.shape[-1]).to(dtype)
         bits = keep_bits((flat.shape[0], self.linear1.out_features), p, dtype) if p > 0 else None
         # Autocast would cast these arguments as it casts a linear layer's; they are cast above.
-        with th.autocast("cpu", enabled=False):
+        with autocast_off("cpu"):
             out = _FeedForward.apply(flat, *(q.to(dtype) for q in params), bits, dropout_scale(p))
         return self.dropout2(out.view(*x.shape[:-1], -1))
 
