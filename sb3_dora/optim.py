@@ -9,7 +9,7 @@ import torch as th
 
 
 def fused_adam(
-    parameters: Iterable[th.Tensor],
+    parameters: Iterable[th.Tensor] | Iterable[dict[str, Any]],
     device: th.device | str,
     optimizer_class: type[th.optim.Adam] | type[th.optim.AdamW] = th.optim.Adam,
     **kwargs: Any,
@@ -19,7 +19,7 @@ def fused_adam(
     ``benchmarks/critic_kernels.py``; about a sixth of a COMBO dynamics step, ``benchmarks/RESULTS.md``). The
     same update up to rounding, and the same state dict.
 
-    :param parameters: the parameters to optimise
+    :param parameters: the parameters to optimise, or their groups (dicts, as torch's optimizers take them)
     :param device: where they are
     :param optimizer_class: ``torch.optim.Adam`` or ``torch.optim.AdamW``
     :param kwargs: the optimizer's other arguments (``lr``, ``weight_decay``, ...)

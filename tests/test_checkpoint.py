@@ -15,7 +15,8 @@ from conftest import TINY_DORA
 from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_dora import DORA, DoraEncoder
-from sb3_dora.checkpoint import Checkpointer, load_latest, previous_path, resumed_logger
+from sb3_dora.checkpoint import Checkpointer, TrainingInterrupted, load_latest, previous_path, resumed_logger
+from sb3_dora.learners.dynamics import GaussianEnsemble
 
 ENCODER_STEPS, CQL_STEPS = 24, 30
 #: Each encoder family: DORA's GRU, a transition MLP (FOCAL), CORRO (a CVAE fitted before the stage), none.
@@ -98,6 +99,65 @@ def test_resume_after_a_crash_in_each_stage_is_exact(
     else:
         assert saved.encoder_trained and saved.num_timesteps == 20
     _assert_same(_weights(_resume(path, random_collected)), reference)
+
+
+def test_combo_resumes_inside_its_dynamics_fit_exactly(
+    random_collected: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # A fit at the paper's sizes runs for hours: it is checkpointed by the training's own rule (here every 5
+    # gradient steps) and goes on from its last checkpoint, not from its start.
+    combo = dict(rollout_batch_size=32, rollout_length=2, rollout_freq=5, dynamics_hidden=[16], dynamics_max_epochs=2)
+    kwargs = dict(learner="combo", learner_kwargs=combo)  # 3,200 training transitions: 13 batches an epoch
+
+    def model() -> DORA:
+        return DORA(
+            dataset=random_collected, **{**TINY_DORA, "encoder_steps": 10, "checkpoint_every_steps": 5}, **kwargs
+        )
+
+    reference = model().learn(CQL_STEPS)
+    original, calls = GaussianEnsemble.loss, []
+
+    def failing(self, inputs, targets):
+        calls.append(1)
+        if len(calls) == 18:  # the fit's 18th step: its last checkpoint is at step 15, inside epoch 2
+            raise RuntimeError("simulated crash")
+        return original(self, inputs, targets)
+
+    path = tmp_path / "ckpt.zip"
+    monkeypatch.setattr(GaussianEnsemble, "loss", failing)
+    with pytest.raises(RuntimeError, match="simulated crash"):
+        model().learn(CQL_STEPS, checkpoint_path=path)
+    monkeypatch.setattr(GaussianEnsemble, "loss", original)
+    saved = DORA.load(path, device="cpu")
+    assert saved.encoder_trained and not bool(saved.dynamics.trained) and saved.num_timesteps == 0
+    progress = saved._learner_setup_state
+    assert progress is not None and (progress["epoch"], progress["batches_done"]) == (1, 2)
+
+    resumed = _resume(path, random_collected)
+    _assert_same(_weights(resumed), _weights(reference))
+    _assert_same(dict(resumed.dynamics.state_dict()), dict(reference.dynamics.state_dict()))
+    assert resumed._learner_setup_state is None
+
+
+def test_sigterm_inside_the_dynamics_fit_stops_it_at_the_next_step_with_a_checkpoint(
+    random_collected: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    combo = dict(rollout_batch_size=32, rollout_length=2, dynamics_hidden=[16], dynamics_max_epochs=2)
+    model = DORA(dataset=random_collected, learner="combo", learner_kwargs=combo, **{**TINY_DORA, "encoder_steps": 4})
+    original, calls = GaussianEnsemble.loss, []
+
+    def signalled(self, inputs, targets):
+        calls.append(1)
+        if len(calls) == 3:
+            os.kill(os.getpid(), signal.SIGTERM)  # the checkpointer's handler only records it
+        return original(self, inputs, targets)
+
+    monkeypatch.setattr(GaussianEnsemble, "loss", signalled)
+    path = tmp_path / "ckpt.zip"
+    with pytest.raises(TrainingInterrupted, match="SIGTERM after dynamics epoch 1, batch 3"):
+        model.learn(10, checkpoint_path=path)
+    assert len(calls) == 3
+    assert DORA.load(path, device="cpu")._learner_setup_state["batches_done"] == 3
 
 
 def test_truncated_checkpoint_falls_back_to_the_previous(random_collected: Path, tmp_path: Path) -> None:

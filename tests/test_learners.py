@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import math
 from functools import partial
 from pathlib import Path
@@ -95,6 +96,55 @@ def test_polyak_update_by_hand() -> None:
         polyak_update(params, targets[:1], 0.25)
 
 
+def softplus(x: float) -> float:
+    return math.log1p(math.exp(x))
+
+
+def test_the_dynamics_loss_by_hand() -> None:
+    # One linear layer per member (no hidden layer), one input, one output: mean and raw log-variance per member.
+    ensemble = GaussianEnsemble(1, 1, n_members=2, n_elites=1, hidden=(), weight_decays=(0.5,))
+    with th.no_grad():
+        ensemble.layers[0].weight.copy_(th.tensor([[[0.5, 0.0]], [[0.0, 0.0]]]))
+        ensemble.layers[0].bias.copy_(th.tensor([[[0.0, 0.0]], [[1.0, -1.0]]]))
+    inputs = th.tensor([[1.0], [2.0]]).expand(2, -1, -1)
+    targets = th.tensor([[1.0], [0.0]]).expand(2, -1, -1)
+
+    def bounded(raw: float) -> float:  # max 0.5, min -10 (the initial bounds)
+        upper = 0.5 - softplus(0.5 - raw)
+        return -10.0 + softplus(upper + 10.0)
+
+    # Member 0: means 0.5 and 1.0 against targets 1 and 0 (squared errors 0.25, 1), raw log-variance 0.
+    # Member 1: means 1 and 1 (squared errors 0, 1), raw log-variance -1.
+    l0, l1 = bounded(0.0), bounded(-1.0)
+    nll = (0.25 + 1.0) / 2 * math.exp(-l0) + l0 + (0.0 + 1.0) / 2 * math.exp(-l1) + l1
+    bounds = 0.01 * (0.5 - (-10.0))
+    # The weight decay (0.5 here) is not in the loss: the optimizer applies it (next test).
+    assert float(ensemble.loss(inputs, targets).detach()) == pytest.approx(nll + bounds, rel=1e-6)
+
+
+def test_the_dynamics_weight_decay_is_adams_on_each_layers_weight() -> None:
+    # Adam's first step moves each parameter by lr against the sign of its gradient plus decay * parameter. All
+    # weights are 1 and their gradients -decay/2 or -3 decay/2, so a weight moves by -lr or +lr exactly when
+    # its own layer's decay is applied; the biases and log-variance bounds (gradient 0, no decay) stay.
+    ensemble = GaussianEnsemble(2, 1, n_members=2, n_elites=1, hidden=(3,), weight_decays=(0.1, 0.3))
+    optimizer = ensemble.optimizer(lr=0.01)
+    before = {name: p.detach().clone() for name, p in ensemble.named_parameters()}
+    expected = {}
+    for layer, decay in zip(ensemble.layers, (0.1, 0.3), strict=True):
+        with th.no_grad():
+            layer.weight.fill_(1.0)
+        halves = th.arange(layer.weight.numel()).view_as(layer.weight) % 2 == 0
+        layer.weight.grad = th.where(halves, -0.5 * decay, -1.5 * decay)
+        expected[layer.weight] = th.where(halves, 1.0 - 0.01, 1.0 + 0.01)
+    for p in ensemble.parameters():
+        if p.grad is None:
+            p.grad = th.zeros_like(p)
+    optimizer.step()
+    for name, p in ensemble.named_parameters():
+        want = expected.get(p, before[name])
+        th.testing.assert_close(p.detach(), want, rtol=0, atol=1e-6, msg=name)
+
+
 def test_the_penalty_samples_share_one_actor_pass_and_draw_independently(random_collected: Path) -> None:
     # s and s' the same state: one pass gives both their Gaussians, and the 2n + 1 draws at it still differ.
     model = DORA(dataset=random_collected, **{**TINY_DORA, "encoder_steps": 0})
@@ -182,6 +232,59 @@ def test_the_dynamics_ensemble_fits_a_linear_system(bfloat16: bool) -> None:
     )
     mean = ensemble(test)[0][ensemble.elites].mean(dim=0)
     assert float((mean - truth).square().mean().detach()) < 0.05
+
+
+class _Stop(Exception):
+    pass
+
+
+@pytest.mark.parametrize("steps_before", [2, 4, 6])  # inside epoch 1, its last batch, inside epoch 2
+def test_a_dynamics_fit_resumed_after_any_step_ends_as_one_never_interrupted(steps_before: int) -> None:
+    gen = th.Generator().manual_seed(0)
+    inputs = th.randn(300, 5, generator=gen)
+    targets = th.tanh(inputs @ th.randn(5, 4, generator=gen)) + 0.01 * th.randn(300, 4, generator=gen)
+
+    def ensemble() -> GaussianEnsemble:
+        th.manual_seed(0)
+        return GaussianEnsemble(5, 4, n_members=3, n_elites=2, hidden=(16, 16), weight_decays=(1e-4, 1e-4, 1e-4))
+
+    fit = partial(GaussianEnsemble.fit, batch_size=64, max_epochs=4, patience=2)  # 240 training rows: 4 batches
+    reference, reference_rng = ensemble(), np.random.default_rng(1)
+    reference_result = fit(reference, inputs, targets, reference_rng)
+
+    interrupted, rng, steps, saved = ensemble(), np.random.default_rng(1), [], {}
+
+    def after_step(where: str) -> None:  # what a checkpoint carries: weights, rng, the fit's progress
+        steps.append(where)
+        if len(steps) == steps_before:
+            saved.update(
+                copy.deepcopy(
+                    {
+                        "progress": interrupted.fit_progress(),
+                        "weights": interrupted.state_dict(),
+                        "rng": rng.bit_generator.state,
+                    }
+                )
+            )
+            raise _Stop
+
+    with pytest.raises(_Stop):
+        fit(interrupted, inputs, targets, rng, after_step=after_step)
+    assert (
+        steps[-1]
+        == {2: "dynamics epoch 1, batch 2", 4: "dynamics epoch 1, batch 4", 6: "dynamics epoch 2, batch 2"}[
+            steps_before
+        ]
+    )
+    assert interrupted.fit_progress() is None  # only while after_step runs
+
+    resumed, resumed_rng = ensemble(), np.random.default_rng(12345)
+    resumed.load_state_dict(saved["weights"])
+    resumed_rng.bit_generator.state = saved["rng"]
+    assert fit(resumed, inputs, targets, resumed_rng, resume=saved["progress"]) == reference_result
+    different = [k for k, v in reference.state_dict().items() if not th.equal(v, resumed.state_dict()[k])]
+    assert not different
+    assert resumed_rng.bit_generator.state == reference_rng.bit_generator.state  # the draws after it, too
 
 
 def test_a_dynamics_sample_is_the_full_ensembles_sample_with_the_same_draws() -> None:

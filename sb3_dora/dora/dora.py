@@ -208,6 +208,7 @@ class DORA(OfflineAlgorithm):
         # and, in a loaded model only, the random states and the encoder stage's buffers to restore.
         self._init_training_state()
         self._encoder_state: dict[str, Any] | None = None
+        self._learner_setup_state: dict[str, Any] | None = None  # a checkpoint's unfinished learner setup
         self.dataset: MultiTaskDataset | None = None
         self._labels: dict[str, th.Tensor] | None = None
         if not _init_setup_model:
@@ -350,7 +351,8 @@ class DORA(OfflineAlgorithm):
                     checkpointer.write()  # the encoder stage's result, kept on its own
             if self._labels is None:
                 self._labels = self._label_transitions()
-            if self._learner.setup(self, self._labels) and checkpointer is not None:
+            after_step = None if checkpointer is None else checkpointer.after_step
+            if self._learner.setup(self, self._labels, after_step=after_step) and checkpointer is not None:
                 checkpointer.write()  # e.g. COMBO's trained dynamics: never trained twice
             while self.num_timesteps < total_timesteps:
                 logs = self._offline_step(self._labels)
@@ -442,18 +444,24 @@ class DORA(OfflineAlgorithm):
         include: Iterable[str] | None = None,
     ) -> None:
         """Save the model as an SB3 zip, with the state that lets a loaded copy train on exactly as this one would
-        (random states, the encoder stage's buffers while it runs, the logged sums): every save is a checkpoint.
+        (random states, the encoder stage's buffers while it runs, a learner's setup while it runs, such as
+        COMBO's dynamics fit, the logged sums): every save is a checkpoint.
 
         :param path: the file (or buffer) to write
         :param exclude: attributes not to save
         :param include: attributes to save although excluded by default
         """
-        if not self.encoder_trained and self.encoder_steps_done > 0:
+        # A loaded model that has not trained yet keeps the states it was loaded with, and saves them again.
+        pending = self._encoder_state, self._learner_setup_state
+        if not self.encoder_trained and self.encoder_steps_done > 0 and self._encoder_state is None:
             self._encoder_state = self.policy.context_encoder.training_state()
+        running_setup = self._learner.setup_state(self)
+        if running_setup is not None:
+            self._learner_setup_state = running_setup
         try:
             super().save(path, exclude, include)
         finally:  # the live model keeps its own state; only a loaded copy restores it
-            self._encoder_state = None
+            self._encoder_state, self._learner_setup_state = pending
 
     @th.no_grad()
     def _label_transitions(self) -> dict[str, th.Tensor]:

@@ -9,7 +9,7 @@ SAC's actor loss and automatic entropy coefficient, which live here once.
 from __future__ import annotations
 
 import abc
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, ClassVar
 
@@ -76,13 +76,25 @@ class OfflineLearner(abc.ABC):
         ``dynamics``)."""
         return []
 
-    def setup(self, model: DORA, labels: dict[str, th.Tensor]) -> bool:
+    def setup(
+        self, model: DORA, labels: dict[str, th.Tensor], *, after_step: Callable[[str], None] | None = None
+    ) -> bool:
         """Prepare the offline stage once the data are labelled, before its first step (COMBO trains its
         dynamics model here, once per model).
 
+        A long setup calls ``after_step`` after each of its gradient steps (DORA's checkpointer: it may write a
+        checkpoint, whose :meth:`setup_state` it then carries, or stop the training on Ctrl-C), and a model
+        loaded from such a checkpoint finds that state in ``model._learner_setup_state`` to go on from.
+
+        :param after_step: called with where the setup stands, after each gradient step, or None
         :return: whether it did work worth a checkpoint
         """
         return False
+
+    def setup_state(self, model: DORA) -> dict[str, Any] | None:
+        """:return: while :meth:`setup` runs its ``after_step``, what a checkpoint written then must carry to go
+        on from there (COMBO: the dynamics fit's progress); None otherwise (default: always)."""
+        return None
 
     @abc.abstractmethod
     def update(self, model: DORA, batch: Batch) -> dict[str, th.Tensor]:

@@ -25,8 +25,8 @@ up to those rollouts, not bit for bit.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from typing import TYPE_CHECKING, ClassVar
+from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 import torch as th
@@ -117,12 +117,15 @@ class COMBO(OfflineLearner):
             self.dynamics_weight_decays,
         ).to(model.device)
 
-    def setup(self, model: DORA, labels: dict[str, th.Tensor]) -> bool:
+    def setup(
+        self, model: DORA, labels: dict[str, th.Tensor], *, after_step: Callable[[str], None] | None = None
+    ) -> bool:
         dynamics: GaussianEnsemble = model.dynamics
         self._termination = termination_fn(model.dataset.env_id)
         self._labels = labels  # the rollouts' start states
         if bool(dynamics.trained):
             return False
+        resume, model._learner_setup_state = model._learner_setup_state, None  # a checkpoint's fit, if any
         obs = labels["observations"].float()
         inputs = th.cat([obs, labels["z"], labels["actions"]], dim=-1)
         targets = th.cat([labels["next_observations"].float() - obs, labels["rewards"].float()[:, None]], dim=-1)
@@ -134,10 +137,15 @@ class COMBO(OfflineLearner):
             lr=self.dynamics_lr,
             max_epochs=self.dynamics_max_epochs,
             autocast=model._autocast,
+            resume=resume,
+            after_step=after_step,
         )
         model.logger.record("dynamics/epochs", result["epochs"])
         model.logger.record("dynamics/holdout_mse", result["holdout_mse"])
         return True
+
+    def setup_state(self, model: DORA) -> dict[str, Any] | None:
+        return model.dynamics.fit_progress()
 
     # ----------------------------------------------------------------------------------------- rollouts
 

@@ -10,13 +10,17 @@ member restored to its best epoch, and the 5 best members kept as elites. A samp
 The input has the transition's ``z`` besides ``(s, a)``: one model of ten tasks' dynamics would otherwise average
 them (BASELINES.md 5); the rollouts hold the start transition's ``z`` fixed.
 
-Two things the reference does not do, neither of which changes a value beyond rounding:
+Three things the reference does not do, none of which changes a value beyond rounding:
 
 - :meth:`GaussianEnsemble.sample` runs each input through its drawn elite alone, not through every member (the
   reference computes all 7 and keeps one); the random draws are the same as for the full computation.
 - Under ``torch.autocast`` (``DORA(precision="bfloat16")``: COMBO fits the model in autocast) the hidden
   layers' matmuls run in bfloat16 and the output layer in float32, so the predicted means and
   log-variances keep float32's precision (a bfloat16 output would round ``Delta s`` to 3 significant digits).
+- The per-layer L2 term is Adam's ``weight_decay`` (:meth:`GaussianEnsemble.optimizer`), not a term of the
+  loss: the reference's ``w / 2 * ||W||^2`` has the gradient ``w * W``, which is what Adam's (not AdamW's) weight
+  decay adds to the gradient, here inside the fused kernel. The term's twenty autograd operations a step (and
+  their backward) were about a tenth of a training step (``benchmarks/dynamics_fit.py``, ``benchmarks/RESULTS.md``).
 """
 
 from __future__ import annotations
@@ -24,6 +28,7 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from contextlib import AbstractContextManager, nullcontext
 from itertools import pairwise
+from typing import Any
 
 import numpy as np
 import torch as th
@@ -71,6 +76,7 @@ class GaussianEnsemble(nn.Module):
         self.register_buffer("input_std", th.ones(in_dim))
         self.register_buffer("elites", th.arange(n_elites))
         self.register_buffer("trained", th.tensor(False))
+        self._progress: dict[str, Any] | None = None  # a running fit's state, for its checkpoints (fit_progress)
 
     def forward(self, inputs: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         """:param inputs: ``(B, in_dim)`` (every member sees them) or ``(n_members, B, in_dim)``.
@@ -113,17 +119,28 @@ class GaussianEnsemble(nn.Module):
         return self._bounded(th.cat(parts)[back])
 
     def loss(self, inputs: th.Tensor, targets: th.Tensor) -> th.Tensor:
-        """The training loss: Gaussian NLL summed over members, weight decay, and the log-variance bounds' term.
+        """The training loss without its weight decay (:meth:`optimizer` applies it): the Gaussian NLL (without
+        its constant) summed over members, and the log-variance bounds' term
+        ``0.01 * (sum max_logvar - sum min_logvar)``.
 
         :param inputs: ``(n_members, B, in_dim)``
         :param targets: ``(n_members, B, out_dim)``
         """
         mean, logvar = self(inputs)
         nll = ((mean - targets).square() * th.exp(-logvar)).mean(dim=(1, 2)) + logvar.mean(dim=(1, 2))
-        decay = sum(
-            w * 0.5 * layer.weight.square().sum() for w, layer in zip(self.weight_decays, self.layers, strict=True)
-        )
-        return nll.sum() + decay + 0.01 * (self.max_logvar.sum() - self.min_logvar.sum())
+        return nll.sum() + 0.01 * (self.max_logvar.sum() - self.min_logvar.sum())
+
+    def optimizer(self, lr: float) -> th.optim.Optimizer:
+        """Adam on every parameter, with each layer's weight decay on its weight (the reference's L2 term
+        ``w / 2 * ||W||^2`` of the loss: its gradient ``w * W`` is what Adam's ``weight_decay`` adds), none on the
+        biases and the log-variance bounds (as the reference's term).
+
+        :param lr: the learning rate
+        """
+        weights = [layer.weight for layer in self.layers]
+        others = [p for p in self.parameters() if all(p is not w for w in weights)]
+        groups = [{"params": [w], "weight_decay": decay} for w, decay in zip(weights, self.weight_decays, strict=True)]
+        return fused_adam([*groups, {"params": others, "weight_decay": 0.0}], self.max_logvar.device, lr=lr)
 
     @th.no_grad()
     def holdout_errors(self, inputs: th.Tensor, targets: th.Tensor) -> th.Tensor:
@@ -142,8 +159,16 @@ class GaussianEnsemble(nn.Module):
         patience: int = 5,
         max_epochs: int | None = None,
         autocast: Callable[[], AbstractContextManager] = nullcontext,
+        resume: dict[str, Any] | None = None,
+        after_step: Callable[[str], None] | None = None,
     ) -> dict[str, float]:
         """Train the ensemble with holdout early stopping, then keep each member's best epoch and the elites.
+
+        A fit can be checkpointed after any of its gradient steps and go on exactly from there: ``after_step`` is
+        called after each step, and while it runs :meth:`fit_progress` gives what a checkpoint must carry; a fit
+        given that as ``resume`` (with the ensemble's weights and ``rng`` as they were then) continues it, to the
+        same weights as a fit never interrupted. At the paper's data sizes a fit runs for hours on a CPU
+        (``benchmarks/dynamics_fit.py``), which is why it has its own checkpoints.
 
         :param inputs: ``(N, in_dim)`` ``[s, z, a]``
         :param targets: ``(N, out_dim)`` ``[Delta s, r]``
@@ -151,47 +176,93 @@ class GaussianEnsemble(nn.Module):
         :param max_epochs: an upper bound of the epochs (None: until early stopping, as the reference)
         :param autocast: the mixed-precision context of the training loss's forward pass (``DORA._autocast``);
             the holdout errors, which decide the stopping, the best epochs and the elites, stay float32
+        :param resume: :meth:`fit_progress` of an interrupted fit on the same data, or None to start one
+        :param after_step: called after each gradient step with where the fit stands (``"dynamics epoch 3,
+            batch 120"``): DORA's checkpointer
         :return: ``epochs`` and the elites' mean ``holdout_mse``
         """
+        # The split and the bootstraps come from rng's state at the start of the fit; a resumed fit draws them
+        # again from that state (saving them would take N x n_members indices).
+        start_rng_state = rng.bit_generator.state if resume is None else resume["start_rng_state"]
+        split_rng = rng if resume is None else _generator_at(rng, start_rng_state)
         n = len(inputs)
         n_holdout = min(int(n * holdout_ratio), max_holdout)
-        order = rng.permutation(n)
+        order = split_rng.permutation(n)
         holdout, train = order[:n_holdout], order[n_holdout:]
         self.input_mean.copy_(inputs[train].mean(dim=0))
         std = inputs[train].std(dim=0)
         self.input_std.copy_(th.where(std < 1e-12, th.ones_like(std), std))  # a constant input is left unscaled
         hold_in, hold_target = inputs[holdout], targets[holdout]
-        optimizer = fused_adam(self.parameters(), inputs.device, lr=lr)
-        bootstraps = rng.integers(len(train), size=(self.n_members, len(train)))  # one resample per member
-        best = self.holdout_errors(hold_in, hold_target)
-        # Each member's layers at its best epoch (the log-variance bounds, shared, keep their last values).
-        snapshot = {k: v.clone() for k, v in self.state_dict().items() if k.startswith("layers.")}
-        epoch = stale = 0
-        while stale < patience and (max_epochs is None or epoch < max_epochs):
-            shuffled = train[bootstraps[:, rng.permutation(len(train))]]  # (n_members, len(train))
-            for start in range(0, len(train), batch_size):
-                idx = th.as_tensor(shuffled[:, start : start + batch_size], device=inputs.device)
-                with autocast():
-                    loss = self.loss(inputs[idx], targets[idx])
-                optimizer.zero_grad(set_to_none=True)
-                loss.backward()
-                optimizer.step()
-            epoch += 1
-            errors = self.holdout_errors(hold_in, hold_target)
-            improved = (best - errors) / best.clamp(min=1e-12) > 0.01
-            if bool(improved.any()):
-                best = th.where(improved, errors, best)
-                state = self.state_dict()
-                for key in snapshot:  # the improved members' (index 0 of each weight is the member)
-                    snapshot[key][improved] = state[key][improved]
-                stale = 0
-            else:
-                stale += 1
+        optimizer = self.optimizer(lr)
+        bootstraps = split_rng.integers(len(train), size=(self.n_members, len(train)))  # one resample per member
+        if resume is None:
+            best = self.holdout_errors(hold_in, hold_target)
+            # Each member's layers at its best epoch (the log-variance bounds, shared, keep their last values).
+            snapshot = {k: v.clone() for k, v in self.state_dict().items() if k.startswith("layers.")}
+            epoch = stale = batches_done = 0
+            epoch_rng_state = None
+        else:
+            optimizer.load_state_dict(resume["optimizer"])
+            device = self.elites.device
+            best = resume["best"].to(device)
+            snapshot = {k: v.to(device) for k, v in resume["snapshot"].items()}
+            epoch, stale, batches_done = resume["epoch"], resume["stale"], resume["batches_done"]
+            epoch_rng_state = resume["epoch_rng_state"]
+        try:
+            while stale < patience and (max_epochs is None or epoch < max_epochs):
+                if batches_done == 0:
+                    epoch_rng_state = rng.bit_generator.state
+                else:  # resumed inside an epoch: its order drawn again, leaving rng as it was after the draw
+                    rng.bit_generator.state = epoch_rng_state
+                shuffled = train[bootstraps[:, rng.permutation(len(train))]]  # (n_members, len(train))
+                for begin in range(batches_done * batch_size, len(train), batch_size):
+                    idx = th.as_tensor(shuffled[:, begin : begin + batch_size], device=inputs.device)
+                    with autocast():
+                        loss = self.loss(inputs[idx], targets[idx])
+                    optimizer.zero_grad(set_to_none=True)
+                    loss.backward()
+                    optimizer.step()
+                    batches_done += 1
+                    if after_step is not None:
+                        self._progress = {
+                            "start_rng_state": start_rng_state,
+                            "epoch_rng_state": epoch_rng_state,
+                            "epoch": epoch,
+                            "batches_done": batches_done,
+                            "stale": stale,
+                            "best": best,
+                            "snapshot": snapshot,
+                            "optimizer": optimizer,
+                        }
+                        after_step(f"dynamics epoch {epoch + 1}, batch {batches_done}")
+                batches_done = 0
+                epoch += 1
+                errors = self.holdout_errors(hold_in, hold_target)
+                improved = (best - errors) / best.clamp(min=1e-12) > 0.01
+                if bool(improved.any()):
+                    best = th.where(improved, errors, best)
+                    state = self.state_dict()
+                    for key in snapshot:  # the improved members' (index 0 of each weight is the member)
+                        snapshot[key][improved] = state[key][improved]
+                    stale = 0
+                else:
+                    stale += 1
+        finally:
+            self._progress = None
         self.load_state_dict({**self.state_dict(), **snapshot})
         errors = self.holdout_errors(hold_in, hold_target)
         self.elites.copy_(th.argsort(errors)[: self.n_elites])
         self.trained.fill_(True)
         return {"epochs": float(epoch), "holdout_mse": float(errors[self.elites].mean())}
+
+    def fit_progress(self) -> dict[str, Any] | None:
+        """:return: while :meth:`fit` calls its ``after_step``, where the fit stands (its ``resume``: the random
+        states that draw its split, bootstraps and the current epoch's order again, the epoch, the batches done
+        in it, the early stopping's counters, each member's best weights and the optimizer's state); otherwise
+        None"""
+        if self._progress is None:
+            return None
+        return {**self._progress, "optimizer": self._progress["optimizer"].state_dict()}
 
     @th.no_grad()
     def sample(self, inputs: th.Tensor, generator: th.Generator | None = None) -> th.Tensor:
@@ -207,3 +278,10 @@ class GaussianEnsemble(nn.Module):
         members = self.elites[th.randint(self.n_elites, (inputs.shape[0],), generator=generator, device=device)]
         mean, logvar = self._members_forward(inputs, members)
         return mean + noise[members, th.arange(inputs.shape[0], device=device)] * th.exp(0.5 * logvar)
+
+
+def _generator_at(rng: np.random.Generator, state: dict[str, Any]) -> np.random.Generator:
+    """:return: a new generator of ``rng``'s kind, at ``state`` (``rng`` is left as it is)."""
+    generator = np.random.Generator(type(rng.bit_generator)())
+    generator.bit_generator.state = state
+    return generator
