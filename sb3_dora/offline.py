@@ -246,15 +246,17 @@ class OfflineAlgorithm(BaseAlgorithm):
         :param exclude: attributes not to save
         :param include: attributes to save although excluded by default
         """
-        self._random_state = {
-            "numpy": self._rng.bit_generator.state,
-            "torch": th.get_rng_state(),
-            "cuda": th.cuda.get_rng_state_all() if th.cuda.is_available() else None,
-        }
+        pending = self._random_state  # a loaded model that has not trained yet saves the states it was loaded with
+        if pending is None:
+            self._random_state = {
+                "numpy": self._rng.bit_generator.state,
+                "torch": th.get_rng_state(),
+                "cuda": th.cuda.get_rng_state_all() if th.cuda.is_available() else None,
+            }
         try:
             super().save(path, exclude, include)
         finally:  # the live model keeps its own state; only a loaded copy restores it
-            self._random_state = None
+            self._random_state = pending
 
     def _restore_random_state(self) -> None:
         """Put back the random states a loaded model was saved with (once, when it starts training again)."""

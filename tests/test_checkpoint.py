@@ -16,6 +16,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_dora import DORA, DoraEncoder
 from sb3_dora.checkpoint import Checkpointer, TrainingInterrupted, load_latest, previous_path, resumed_logger
+from sb3_dora.encoders.corro import TransitionCVAE
 from sb3_dora.learners.dynamics import GaussianEnsemble
 
 ENCODER_STEPS, CQL_STEPS = 24, 30
@@ -65,8 +66,9 @@ def _resume(path: Path, data: Path) -> DORA:
     return model.learn(CQL_STEPS - model.num_timesteps, reset_num_timesteps=False, checkpoint_path=path)
 
 
-#: Every family in the CQL stage, and every family with an encoder stage in it.
+#: Every family in the CQL stage, every family with an encoder stage in it, and CORRO inside its CVAE's fit.
 CRASHES = [(family, "cql") for family in sorted(FAMILIES)] + [(f, "encoder") for f in sorted(FAMILIES) if f != "cql"]
+CRASHES.append(("corro", "cvae"))
 
 
 @pytest.mark.parametrize(("family", "stage"), CRASHES)
@@ -90,15 +92,53 @@ def test_resume_after_a_crash_in_each_stage_is_exact(
         with pytest.raises(RuntimeError, match="simulated crash"):
             model.learn(CQL_STEPS, checkpoint_path=path)
         monkeypatch.setattr(encoder_class, "representation_loss", original)
+    elif stage == "cvae":  # the CVAE's 18th step fails (of 32): the last checkpoint is at its step 15
+        original, calls = TransitionCVAE.loss, []
+
+        def failing(self, *batch):
+            calls.append(1)
+            if len(calls) == 18:
+                raise RuntimeError("simulated crash")
+            return original(self, *batch)
+
+        monkeypatch.setattr(TransitionCVAE, "loss", failing)
+        with pytest.raises(RuntimeError, match="simulated crash"):
+            model.learn(CQL_STEPS, checkpoint_path=path)
+        monkeypatch.setattr(TransitionCVAE, "loss", original)
     else:
         with pytest.raises(RuntimeError, match="simulated crash"):
             model.learn(CQL_STEPS, callback=_Crash(at=23), checkpoint_path=path)
     saved = DORA.load(path, device="cpu")
     if stage == "encoder":
-        assert not saved.encoder_trained and saved.encoder_steps_done == 15
+        # CORRO's CVAE fit before the stage (32 steps) counts in the checkpointer's steps too.
+        assert not saved.encoder_trained and saved.encoder_steps_done == (13 if family == "corro" else 15)
+    elif stage == "cvae":
+        assert saved.encoder_steps_done == 0 and saved._encoder_setup_state["batches_done"] == 15
     else:
         assert saved.encoder_trained and saved.num_timesteps == 20
     _assert_same(_weights(_resume(path, random_collected)), reference)
+
+
+def test_a_checkpoint_loaded_and_saved_again_before_training_keeps_its_encoder_state(
+    random_collected: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    reference = _weights(_model(random_collected).learn(CQL_STEPS))
+    path, copied = tmp_path / "ckpt.zip", tmp_path / "copy.zip"
+    model = _model(random_collected)
+    original, calls = DoraEncoder.representation_loss, []
+
+    def failing(self, windows, task_ids):
+        calls.append(1)
+        if len(calls) == 18:  # the last checkpoint is at encoder step 15
+            raise RuntimeError("simulated crash")
+        return original(self, windows, task_ids)
+
+    monkeypatch.setattr(DoraEncoder, "representation_loss", failing)
+    with pytest.raises(RuntimeError, match="simulated crash"):
+        model.learn(CQL_STEPS, checkpoint_path=path)
+    monkeypatch.setattr(DoraEncoder, "representation_loss", original)
+    DORA.load(path, device="cpu").save(copied)  # e.g. copied elsewhere before the training goes on
+    _assert_same(_weights(_resume(copied, random_collected)), reference)
 
 
 def test_combo_resumes_inside_its_dynamics_fit_exactly(

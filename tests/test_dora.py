@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import warnings
 from pathlib import Path
+from typing import ClassVar
 
 import gymnasium as gym
 import numpy as np
@@ -168,6 +169,22 @@ def test_custom_encoder_plugs_in(random_collected: Path, tmp_path: Path) -> None
     assert isinstance(loaded.policy.context_encoder, MeanPoolEncoder)
     obs = np.zeros(9)
     np.testing.assert_array_equal(model.predict(obs)[0], loaded.predict(obs)[0])
+
+
+class SetupCountingEncoder(MeanPoolEncoder):
+    """A custom encoder whose ``setup_data`` has the hook's first signature, ``(dataset)`` alone."""
+
+    calls: ClassVar[list[int]] = []
+
+    def setup_data(self, dataset):
+        self.calls.append(len(dataset))
+
+
+def test_a_custom_encoders_setup_data_of_the_dataset_alone_still_runs(random_collected: Path, tmp_path: Path) -> None:
+    kwargs = {**TINY_DORA, "encoder_steps": 5}
+    kwargs["policy_kwargs"] = dict(net_arch=[16], context_encoder_class=SetupCountingEncoder)
+    DORA(dataset=random_collected, latent_dim=3, **kwargs).learn(2, checkpoint_path=tmp_path / "ckpt.zip")
+    assert SetupCountingEncoder.calls == [4000]
 
 
 def test_dataset_spaces_must_match_the_env(random_collected: Path) -> None:

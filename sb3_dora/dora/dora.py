@@ -12,6 +12,7 @@ Training is offline and in two stages (paper, Algorithm 1):
 
 from __future__ import annotations
 
+import inspect
 import io
 import os
 from collections.abc import Callable, Iterable
@@ -208,6 +209,7 @@ class DORA(OfflineAlgorithm):
         # and, in a loaded model only, the random states and the encoder stage's buffers to restore.
         self._init_training_state()
         self._encoder_state: dict[str, Any] | None = None
+        self._encoder_setup_state: dict[str, Any] | None = None  # a checkpoint's unfinished encoder setup_data
         self._learner_setup_state: dict[str, Any] | None = None  # a checkpoint's unfinished learner setup
         self.dataset: MultiTaskDataset | None = None
         self._labels: dict[str, th.Tensor] | None = None
@@ -409,7 +411,12 @@ class DORA(OfflineAlgorithm):
             encoder.load_training_state(self._encoder_state)
             self._encoder_state = None
         elif self.encoder_steps_done < steps:
-            encoder.setup_data(dataset)
+            resume, self._encoder_setup_state = self._encoder_setup_state, None  # a checkpoint's, if any
+            if "after_step" in inspect.signature(encoder.setup_data).parameters:
+                after_step = None if _checkpointer is None else _checkpointer.after_step
+                encoder.setup_data(dataset, after_step=after_step, resume=resume)
+            else:  # a custom encoder's setup_data(dataset): run whole, without checkpoints inside it
+                encoder.setup_data(dataset)
         first = self.encoder_steps_done + 1
         bar = tqdm(total=steps, initial=first - 1, desc="encoder", unit="step", disable=not progress_bar)
         for step in range(first, steps + 1):
@@ -452,16 +459,21 @@ class DORA(OfflineAlgorithm):
         :param include: attributes to save although excluded by default
         """
         # A loaded model that has not trained yet keeps the states it was loaded with, and saves them again.
-        pending = self._encoder_state, self._learner_setup_state
+        pending = self._encoder_state, self._encoder_setup_state, self._learner_setup_state
         if not self.encoder_trained and self.encoder_steps_done > 0 and self._encoder_state is None:
             self._encoder_state = self.policy.context_encoder.training_state()
-        running_setup = self._learner.setup_state(self)
-        if running_setup is not None:
-            self._learner_setup_state = running_setup
+        encoder_setup, learner_setup = (
+            self.policy.context_encoder.setup_data_progress(),
+            self._learner.setup_state(self),
+        )
+        if encoder_setup is not None:  # saved during the encoder's setup_data (CORRO's CVAE fit)
+            self._encoder_setup_state = encoder_setup
+        if learner_setup is not None:  # saved during the learner's setup (COMBO's dynamics fit)
+            self._learner_setup_state = learner_setup
         try:
             super().save(path, exclude, include)
         finally:  # the live model keeps its own state; only a loaded copy restores it
-            self._encoder_state, self._learner_setup_state = pending
+            self._encoder_state, self._encoder_setup_state, self._learner_setup_state = pending
 
     @th.no_grad()
     def _label_transitions(self) -> dict[str, th.Tensor]:

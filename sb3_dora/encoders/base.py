@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
@@ -47,12 +48,30 @@ class ContextEncoder(nn.Module, ABC):
     #: False for an encoder that is not trained (the encoder stage then runs no step).
     trainable: ClassVar[bool] = True
 
-    def setup_data(self, dataset: MultiTaskDataset) -> None:
+    def setup_data(
+        self,
+        dataset: MultiTaskDataset,
+        *,
+        after_step: Callable[[str], None] | None = None,
+        resume: dict[str, Any] | None = None,
+    ) -> None:
         """Prepare anything the loss needs from the whole offline dataset (called once, before :meth:`setup_tasks`
         and the encoder's first step; a no-op by default). CORRO fits its generative model of ``s'`` here.
 
+        A long setup calls ``after_step`` after each of its gradient steps (DORA's checkpointer), and while it runs
+        :meth:`setup_data_progress` gives what a checkpoint must carry; DORA passes that back as ``resume`` to the
+        setup of a model loaded from such a checkpoint. A subclass whose ``setup_data`` takes only ``dataset``
+        still works: DORA then passes neither, and the setup runs whole again after an interruption.
+
         :param dataset: the training data
+        :param after_step: called with where the setup stands after each of its gradient steps, or None
+        :param resume: :meth:`setup_data_progress` of an interrupted setup, or None
         """
+
+    def setup_data_progress(self) -> dict[str, Any] | None:
+        """:return: while :meth:`setup_data` calls its ``after_step``, what lets it go on from there (a picklable
+        mapping); otherwise None (default: always)."""
+        return None
 
     def training_state(self) -> dict[str, Any]:
         """What the encoder stage needs besides the parameters to go on exactly after a checkpoint: by default

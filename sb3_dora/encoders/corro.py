@@ -27,6 +27,7 @@ aggregator (CORRO's own option) is used.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -149,6 +150,7 @@ class CorroEncoder(ContextEncoder):
         self.action_mean: th.Tensor | None = None
         self.action_std: th.Tensor | None = None
         self.cvae_loss: float | None = None  # the last epoch's mean CVAE loss
+        self._progress: dict[str, Any] | None = None  # a running CVAE fit's state, for its checkpoints
 
     def embed(self, transitions: th.Tensor) -> th.Tensor:
         """:return: unit-norm embeddings of transitions ``(..., 2 * obs_dim + act_dim)``."""
@@ -159,10 +161,23 @@ class CorroEncoder(ContextEncoder):
         transitions, mask = window_transitions(windows, self.obs_dim)
         return masked_mean(self.embed(transitions), mask)
 
-    def setup_data(self, dataset: MultiTaskDataset) -> None:
+    def setup_data(
+        self,
+        dataset: MultiTaskDataset,
+        *,
+        after_step: Callable[[str], None] | None = None,
+        resume: dict[str, Any] | None = None,
+    ) -> None:
         """Fit the CVAE on every ``(s, a, s')`` of the dataset (standardised states), then freeze it.
 
+        ``cvae_epochs`` passes of batch ``cvae_batch_size`` over the paper's two million transitions are 1.5 million
+        steps, so the fit is checkpointed as the encoder stage is (``after_step``, :meth:`setup_data_progress`)
+        and a resumed one goes on from its last checkpoint, to the same CVAE as a fit never interrupted.
+
         :param dataset: the training data
+        :param after_step: called after each gradient step (DORA's checkpointer), or None
+        :param resume: :meth:`setup_data_progress` of an interrupted fit, with the global random state of the
+            device as it was then (DORA's checkpoints restore it), or None
         """
         device = next(self.parameters()).device
         self.cvae.to(device)
@@ -175,18 +190,57 @@ class CorroEncoder(ContextEncoder):
         next_obs = self._standardise(th.as_tensor(dataset.next_observations, device=device))
         actions = self._standardise_actions(th.as_tensor(dataset.actions, device=device))
         optimizer = fused_adam(self.cvae.parameters(), device, lr=self.cvae_lr)
+        first_epoch, batches_done, epoch_rng_state = 0, 0, None
+        total: th.Tensor | float = 0.0
+        if resume is not None:
+            self.cvae.load_state_dict(resume["cvae"])
+            optimizer.load_state_dict(resume["optimizer"])
+            first_epoch, batches_done = resume["epoch"], resume["batches_done"]
+            epoch_rng_state, total = resume["epoch_rng_state"], resume["total"].to(device)
         self.cvae.train(True)
-        for _ in range(self.cvae_epochs):
-            total, batches = 0.0, 0
-            for idx in th.randperm(len(obs), device=device).split(self.cvae_batch_size):
-                loss = self.cvae.loss(obs[idx], actions[idx], next_obs[idx])
-                optimizer.zero_grad(set_to_none=True)
-                loss.backward()
-                optimizer.step()
-                total, batches = total + loss.detach(), batches + 1
-            self.cvae_loss = float(total) / batches
+        try:
+            for epoch in range(first_epoch, self.cvae_epochs):
+                if batches_done == 0:
+                    epoch_rng_state, total = _rng_state(device), 0.0
+                    order = th.randperm(len(obs), device=device)
+                else:  # resumed inside the epoch: its order drawn again, the random state left as restored
+                    current = _rng_state(device)
+                    _set_rng_state(device, epoch_rng_state)
+                    order = th.randperm(len(obs), device=device)
+                    _set_rng_state(device, current)
+                batches = order.split(self.cvae_batch_size)
+                for idx in batches[batches_done:]:
+                    loss = self.cvae.loss(obs[idx], actions[idx], next_obs[idx])
+                    optimizer.zero_grad(set_to_none=True)
+                    loss.backward()
+                    optimizer.step()
+                    total, batches_done = total + loss.detach(), batches_done + 1
+                    if after_step is not None:
+                        self._progress = {
+                            "epoch": epoch,
+                            "batches_done": batches_done,
+                            "epoch_rng_state": epoch_rng_state,
+                            "total": total,
+                            "optimizer": optimizer,
+                        }
+                        after_step(f"CORRO's CVAE epoch {epoch + 1}, batch {batches_done}")
+                self.cvae_loss = float(total) / batches_done
+                batches_done = 0
+        finally:
+            self._progress = None
         self.cvae.train(False)
         self.cvae.requires_grad_(False)
+
+    def setup_data_progress(self) -> dict[str, Any] | None:
+        """:return: while :meth:`setup_data` calls its ``after_step``: the CVAE's weights and optimizer state, the
+        epoch, the batches done in it, the random state that draws its order again and its loss sum so far"""
+        if self._progress is None:
+            return None
+        return {
+            **self._progress,
+            "cvae": self.cvae.state_dict(),
+            "optimizer": self._progress["optimizer"].state_dict(),
+        }
 
     def training_state(self) -> dict[str, Any]:
         """The fitted CVAE and the state statistics, besides the buffers (for a checkpoint of the encoder stage)."""
@@ -256,3 +310,15 @@ class CorroEncoder(ContextEncoder):
             "negative_spread": spread.detach(),
             "n_queries": th.tensor(float(len(queries)), device=windows.device),
         }
+
+
+def _rng_state(device: th.device) -> th.Tensor:
+    """:return: the global random state of ``device``'s generator (the one ``th.randperm(device=...)`` draws from)."""
+    return th.cuda.get_rng_state(device) if device.type == "cuda" else th.get_rng_state()
+
+
+def _set_rng_state(device: th.device, state: th.Tensor) -> None:
+    if device.type == "cuda":
+        th.cuda.set_rng_state(state, device)
+    else:
+        th.set_rng_state(state)
