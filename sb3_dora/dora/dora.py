@@ -451,8 +451,8 @@ class DORA(OfflineAlgorithm):
         include: Iterable[str] | None = None,
     ) -> None:
         """Save the model as an SB3 zip, with the state that lets a loaded copy train on exactly as this one would
-        (random states, the encoder stage's buffers while it runs, a learner's setup while it runs, such as
-        COMBO's dynamics fit, the logged sums): every save is a checkpoint.
+        (random states, the encoder stage's buffers while it runs, the progress of a fit before a stage while it
+        runs: CORRO's CVAE, COMBO's dynamics; the logged sums): every save is a checkpoint.
 
         :param path: the file (or buffer) to write
         :param exclude: attributes not to save

@@ -212,9 +212,10 @@ class GaussianEnsemble(nn.Module):
             while stale < patience and (max_epochs is None or epoch < max_epochs):
                 if batches_done == 0:
                     epoch_rng_state = rng.bit_generator.state
-                else:  # resumed inside an epoch: its order drawn again, leaving rng as it was after the draw
-                    rng.bit_generator.state = epoch_rng_state
-                shuffled = train[bootstraps[:, rng.permutation(len(train))]]  # (n_members, len(train))
+                    epoch_order = rng.permutation(len(train))
+                else:  # resumed inside the epoch: its order drawn again, rng left as the checkpoint restored it
+                    epoch_order = _generator_at(rng, epoch_rng_state).permutation(len(train))
+                shuffled = train[bootstraps[:, epoch_order]]  # (n_members, len(train))
                 for begin in range(batches_done * batch_size, len(train), batch_size):
                     idx = th.as_tensor(shuffled[:, begin : begin + batch_size], device=inputs.device)
                     with autocast():
