@@ -23,6 +23,7 @@ from pathlib import Path
 from types import FrameType
 from typing import Any, TypeVar
 
+import torch as th
 from stable_baselines3.common.logger import CSVOutputFormat, Logger, configure
 
 from sb3_dora.atomic import written_atomically
@@ -45,6 +46,19 @@ class TrainingInterrupted(KeyboardInterrupt):
     def __init__(self, message: str, checkpoint: Path) -> None:
         super().__init__(message)
         self.checkpoint = checkpoint
+
+
+def on_cpu(state: Any) -> Any:
+    """``state`` with every tensor in it (in dicts, lists and tuples) on the CPU. A checkpoint's training state is
+    pickled with the model's data, where SB3's ``load`` has no ``map_location``: a tensor pickled on a GPU could
+    not be loaded on a machine without one. CPU tensors are kept as they are, not copied."""
+    if isinstance(state, th.Tensor):
+        return state.cpu()
+    if isinstance(state, dict):
+        return {key: on_cpu(value) for key, value in state.items()}
+    if isinstance(state, (list, tuple)):
+        return type(state)(on_cpu(value) for value in state)
+    return state
 
 
 def previous_path(path: Path) -> Path:

@@ -28,7 +28,7 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback
 from stable_baselines3.common.utils import configure_logger
 from tqdm.auto import tqdm
 
-from sb3_dora.checkpoint import CHECKPOINT_EVERY_MINUTES, CHECKPOINT_EVERY_STEPS, Checkpointer
+from sb3_dora.checkpoint import CHECKPOINT_EVERY_MINUTES, CHECKPOINT_EVERY_STEPS, Checkpointer, on_cpu
 from sb3_dora.data.dataset import MultiTaskDataset
 from sb3_dora.dora.policies import DoraPolicy, DoraState
 from sb3_dora.encoders.base import resolve_encoder_class
@@ -461,15 +461,15 @@ class DORA(OfflineAlgorithm):
         # A loaded model that has not trained yet keeps the states it was loaded with, and saves them again.
         pending = self._encoder_state, self._encoder_setup_state, self._learner_setup_state
         if not self.encoder_trained and self.encoder_steps_done > 0 and self._encoder_state is None:
-            self._encoder_state = self.policy.context_encoder.training_state()
+            self._encoder_state = on_cpu(self.policy.context_encoder.training_state())
         encoder_setup, learner_setup = (
             self.policy.context_encoder.setup_data_progress(),
             self._learner.setup_state(self),
         )
         if encoder_setup is not None:  # saved during the encoder's setup_data (CORRO's CVAE fit)
-            self._encoder_setup_state = encoder_setup
+            self._encoder_setup_state = on_cpu(encoder_setup)
         if learner_setup is not None:  # saved during the learner's setup (COMBO's dynamics fit)
-            self._learner_setup_state = learner_setup
+            self._learner_setup_state = on_cpu(learner_setup)
         try:
             super().save(path, exclude, include)
         finally:  # the live model keeps its own state; only a loaded copy restores it
