@@ -119,7 +119,7 @@ def test_resume_after_a_crash_in_each_stage_is_exact(
     _assert_same(_weights(_resume(path, random_collected)), reference)
 
 
-def test_a_checkpoint_loaded_and_saved_again_before_training_keeps_its_encoder_state(
+def test_a_checkpoint_loaded_and_saved_again_before_training_keeps_its_random_states_and_encoder_buffers(
     random_collected: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     reference = _weights(_model(random_collected).learn(CQL_STEPS))
