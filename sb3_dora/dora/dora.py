@@ -318,9 +318,10 @@ class DORA(OfflineAlgorithm):
         """Train the encoder (once, ``encoder_steps``), freeze it, label the data, then run CQL.
 
         A model loaded from a checkpoint (or any saved model) goes on exactly where it was saved: an unfinished
-        encoder stage resumes at its step, and ``learn(remaining, reset_num_timesteps=False)`` runs the CQL
-        steps that remain (SB3's convention: ``total_timesteps`` more steps), with the random states, optimizers
-        and logged sums as they were; on CPU the result equals an uninterrupted training's bit for bit.
+        encoder stage resumes at its step, an unfinished fit before a stage (CORRO's CVAE, COMBO's dynamics) at
+        its step, and ``learn(remaining, reset_num_timesteps=False)`` runs the CQL steps that remain (SB3's
+        convention: ``total_timesteps`` more steps), with the random states, optimizers and logged sums as they
+        were; on CPU the result equals an uninterrupted training's bit for bit.
 
         :param total_timesteps: CQL gradient steps (``num_timesteps`` counts them)
         :param callback: SB3 callback(s), called after every CQL gradient step
@@ -329,8 +330,9 @@ class DORA(OfflineAlgorithm):
         :param reset_num_timesteps: start the step count at zero
         :param progress_bar: show progress bars for both stages
         :param checkpoint_path: write checkpoints of both stages to this ``.zip`` every
-            ``checkpoint_every_steps`` gradient steps or ``checkpoint_every_minutes``, at the end of the encoder
-            stage, and on Ctrl-C or SIGTERM, which then stop the training (:mod:`sb3_dora.checkpoint`)
+            ``checkpoint_every_steps`` gradient steps (the fits' before a stage included) or
+            ``checkpoint_every_minutes``, at the end of the encoder stage, and on Ctrl-C or SIGTERM, which then stop
+            the training (:mod:`sb3_dora.checkpoint`)
         :param on_checkpoint: called with the checkpoint's path after each checkpoint is written
         :return: the trained model
         :raises ValueError: without a dataset; FloatingPointError when a loss becomes NaN or infinite;
