@@ -66,6 +66,25 @@ def _resume(path: Path, data: Path) -> DORA:
     return model.learn(CQL_STEPS - model.num_timesteps, reset_num_timesteps=False, checkpoint_path=path)
 
 
+def _learn_until_a_call_fails(
+    model: DORA, path: Path, owner: type, method: str, call: int, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Train ``model`` with checkpoints at ``path`` until the ``call``-th call of ``owner.method`` crashes it, then
+    put the method back."""
+    original, calls = getattr(owner, method), []
+
+    def failing(self, *args):
+        calls.append(1)
+        if len(calls) == call:
+            raise RuntimeError("simulated crash")
+        return original(self, *args)
+
+    monkeypatch.setattr(owner, method, failing)
+    with pytest.raises(RuntimeError, match="simulated crash"):
+        model.learn(CQL_STEPS, checkpoint_path=path)
+    monkeypatch.setattr(owner, method, original)
+
+
 #: Every family in the CQL stage, every family with an encoder stage in it, and CORRO inside its CVAE's fit.
 CRASHES = [(family, "cql") for family in sorted(FAMILIES)] + [(f, "encoder") for f in sorted(FAMILIES) if f != "cql"]
 CRASHES.append(("corro", "cvae"))
@@ -80,31 +99,9 @@ def test_resume_after_a_crash_in_each_stage_is_exact(
     model = _model(random_collected, family)
     if stage == "encoder":  # the 18th encoder step fails: the last checkpoint is at step 15
         encoder_class = type(model.policy.context_encoder)
-        original, calls = encoder_class.representation_loss, []
-
-        def failing(self, windows, task_ids):
-            calls.append(1)
-            if len(calls) == 18:
-                raise RuntimeError("simulated crash")
-            return original(self, windows, task_ids)
-
-        monkeypatch.setattr(encoder_class, "representation_loss", failing)
-        with pytest.raises(RuntimeError, match="simulated crash"):
-            model.learn(CQL_STEPS, checkpoint_path=path)
-        monkeypatch.setattr(encoder_class, "representation_loss", original)
+        _learn_until_a_call_fails(model, path, encoder_class, "representation_loss", 18, monkeypatch)
     elif stage == "cvae":  # the CVAE's 18th step fails (of 32): the last checkpoint is at its step 15
-        original, calls = TransitionCVAE.loss, []
-
-        def failing(self, *batch):
-            calls.append(1)
-            if len(calls) == 18:
-                raise RuntimeError("simulated crash")
-            return original(self, *batch)
-
-        monkeypatch.setattr(TransitionCVAE, "loss", failing)
-        with pytest.raises(RuntimeError, match="simulated crash"):
-            model.learn(CQL_STEPS, checkpoint_path=path)
-        monkeypatch.setattr(TransitionCVAE, "loss", original)
+        _learn_until_a_call_fails(model, path, TransitionCVAE, "loss", 18, monkeypatch)
     else:
         with pytest.raises(RuntimeError, match="simulated crash"):
             model.learn(CQL_STEPS, callback=_Crash(at=23), checkpoint_path=path)
@@ -124,19 +121,8 @@ def test_a_checkpoint_loaded_and_saved_again_before_training_keeps_its_random_st
 ) -> None:
     reference = _weights(_model(random_collected).learn(CQL_STEPS))
     path, copied = tmp_path / "ckpt.zip", tmp_path / "copy.zip"
-    model = _model(random_collected)
-    original, calls = DoraEncoder.representation_loss, []
-
-    def failing(self, windows, task_ids):
-        calls.append(1)
-        if len(calls) == 18:  # the last checkpoint is at encoder step 15
-            raise RuntimeError("simulated crash")
-        return original(self, windows, task_ids)
-
-    monkeypatch.setattr(DoraEncoder, "representation_loss", failing)
-    with pytest.raises(RuntimeError, match="simulated crash"):
-        model.learn(CQL_STEPS, checkpoint_path=path)
-    monkeypatch.setattr(DoraEncoder, "representation_loss", original)
+    # The 18th encoder step fails: the last checkpoint is at encoder step 15.
+    _learn_until_a_call_fails(_model(random_collected), path, DoraEncoder, "representation_loss", 18, monkeypatch)
     DORA.load(path, device="cpu").save(copied)  # e.g. copied elsewhere before the training goes on
     _assert_same(_weights(_resume(copied, random_collected)), reference)
 
@@ -155,19 +141,9 @@ def test_combo_resumes_inside_its_dynamics_fit_exactly(
         )
 
     reference = model().learn(CQL_STEPS)
-    original, calls = GaussianEnsemble.loss, []
-
-    def failing(self, inputs, targets):
-        calls.append(1)
-        if len(calls) == 18:  # the fit's 18th step: its last checkpoint is at step 15, inside epoch 2
-            raise RuntimeError("simulated crash")
-        return original(self, inputs, targets)
-
     path = tmp_path / "ckpt.zip"
-    monkeypatch.setattr(GaussianEnsemble, "loss", failing)
-    with pytest.raises(RuntimeError, match="simulated crash"):
-        model().learn(CQL_STEPS, checkpoint_path=path)
-    monkeypatch.setattr(GaussianEnsemble, "loss", original)
+    # The fit's 18th step fails: its last checkpoint is at step 15, inside epoch 2.
+    _learn_until_a_call_fails(model(), path, GaussianEnsemble, "loss", 18, monkeypatch)
     saved = DORA.load(path, device="cpu")
     assert saved.encoder_trained and not bool(saved.dynamics.trained) and saved.num_timesteps == 0
     progress = saved._learner_setup_state
