@@ -33,6 +33,10 @@ CHECKPOINT_EVERY_STEPS = 10_000
 CHECKPOINT_EVERY_MINUTES = 10.0
 
 Model = TypeVar("Model")
+_TRAINING_RESUME_HINT = (
+    "run the same command again (or DORA.load('{path}') and learn on with reset_num_timesteps=False) to go on from "
+    "there."
+)
 
 
 class TrainingInterrupted(KeyboardInterrupt):
@@ -77,6 +81,8 @@ class Checkpointer:
     :param every_minutes: write when this many minutes have passed since the last one (None: never by time)
     :param save: writes the model to a path (``model.save``)
     :param on_write: called with the checkpoint's path after each write (a remote worker sends it home)
+    :param resume_hint: how to go on from the checkpoint, for the message of an interruption (``{path}`` is
+        replaced by the checkpoint's path); default that of a training
     """
 
     def __init__(
@@ -86,6 +92,7 @@ class Checkpointer:
         every_steps: int | None = CHECKPOINT_EVERY_STEPS,
         every_minutes: float | None = CHECKPOINT_EVERY_MINUTES,
         on_write: Callable[[Path], None] | None = None,
+        resume_hint: str = _TRAINING_RESUME_HINT,
     ) -> None:
         self.path = Path(path)
         if self.path.suffix != ".zip":
@@ -95,6 +102,7 @@ class Checkpointer:
                 raise ValueError(f"checkpoint {name} must be positive or None, got {value!r}.")
         self.save = save
         self.on_write = on_write
+        self.resume_hint = resume_hint
         self.every_steps = every_steps
         self.every_minutes = every_minutes
         self.signal_name: str | None = None
@@ -149,8 +157,8 @@ class Checkpointer:
         if self.signal_name is not None:
             path = self.write()
             raise TrainingInterrupted(
-                f"{self.signal_name} after {where}: checkpoint written to {path}; run the same command again (or "
-                f"DORA.load('{path}') and learn on with reset_num_timesteps=False) to go on from there.",
+                f"{self.signal_name} after {where}: checkpoint written to {path}; "
+                f"{self.resume_hint.replace('{path}', str(path))}",
                 path,
             )
         if due:

@@ -44,6 +44,7 @@ def _cmd_collect(args: argparse.Namespace) -> int:
         config=args.config,
         progress_bar=not args.no_progress,
         backend=backend,
+        checkpoint=_checkpoint(args),
     )
     print(
         f"{len(folders)} task dataset(s) in {Path(args.out).resolve()}: inspect them with `sb3-dora inspect {args.out}`"
@@ -209,6 +210,12 @@ def build_parser() -> argparse.ArgumentParser:
     collect.add_argument("--storage", choices=STORAGE_FORMATS, default="minari")
     collect.add_argument("--config", default=None, help="rl-zoo SAC config (default: zoo_configs/sac.yml)")
     collect.add_argument("--no-progress", action="store_true", help="no progress bar")
+    collect.add_argument(
+        "--checkpoint-every-steps", type=int, default=None, help="SAC steps between two checkpoints of a task"
+    )
+    collect.add_argument(
+        "--checkpoint-every-minutes", type=float, default=None, help="minutes between two checkpoints of a task"
+    )
     _add_backend_arguments(collect)
     collect.set_defaults(func=_cmd_collect)
 

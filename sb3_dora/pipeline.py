@@ -376,7 +376,8 @@ def read_settings(out: str | os.PathLike) -> dict[str, Any]:
 def collect_stage(
     out: Path, settings: dict[str, Any], n_jobs: int = 1, progress_bar: bool = True, backend: Backend | None = None
 ) -> Path:
-    """Stage 1: the behaviour data in ``out/data`` (finished tasks are kept and skipped).
+    """Stage 1: the behaviour data in ``out/data`` (finished tasks are kept and skipped; an unfinished task goes
+    on from its checkpoint, written every 10,000 SAC steps or 10 minutes and on Ctrl-C or SIGTERM).
 
     :param n_jobs: tasks collected at once (without ``backend``: in local processes)
     :param backend: where the tasks run, default ``n_jobs`` local processes

@@ -83,6 +83,31 @@ def tiny_sac_config(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return path
 
 
+#: Collection checkpoints often enough for a task of 300 SAC steps: at steps 40, 80, ..., 280.
+CHECKPOINT_EVERY_40 = {"every_steps": 40, "every_minutes": None}
+
+
+def collect_until_a_step_fails(out: Path, config: Path, step: int, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Collect Pendulum-gravity's task 0 with a checkpoint every 40 SAC steps until its ``step``-th env step crashes
+    it, then put the env's step back."""
+    from sb3_dora.data.collect import TransitionRecorder, collect
+
+    original, calls = TransitionRecorder.step, []
+
+    def failing(self, action):
+        calls.append(1)
+        if len(calls) == step:
+            raise RuntimeError("simulated crash")
+        return original(self, action)
+
+    monkeypatch.setattr(TransitionRecorder, "step", failing)
+    with pytest.raises(RuntimeError, match="simulated crash"):
+        collect(
+            "DoraPendulumGravity-v0", out, tasks=[0], config=config, progress_bar=False, checkpoint=CHECKPOINT_EVERY_40
+        )
+    monkeypatch.setattr(TransitionRecorder, "step", original)
+
+
 @pytest.fixture(scope="session")
 def collected(tmp_path_factory: pytest.TempPathFactory, tiny_sac_config: Path) -> Path:
     """Two Pendulum-gravity tasks of 300 SAC transitions each, in Minari storage."""

@@ -11,10 +11,14 @@ from pathlib import Path
 import pandas as pd
 import pytest
 import torch as th
+from conftest import collect_until_a_step_fails
 
 from sb3_dora import DORA, pipeline
 from sb3_dora.backends import Job, Notify, ProcessBackend, RayBackend, SerialBackend, land, make_backend, pack
 from sb3_dora.cli import main
+from sb3_dora.data import load_task_dataset
+from sb3_dora.data.collect import collect
+from sb3_dora.data.sac_checkpoint import load_task_state, read_task_settings, save_task_state, task_checkpoint_path
 
 HAS_RAY = importlib.util.find_spec("ray") is not None
 
@@ -166,7 +170,14 @@ def test_processes_write_the_files_of_a_serial_run(serial_grid: Path, tiny_confi
 
 
 @pytest.mark.skipif(not HAS_RAY, reason="Ray is an optional extra: pip install 'sb3-dora[ray]'")
-def test_ray_writes_the_files_of_a_serial_run(serial_grid: Path, tiny_config: Path, tmp_path: Path) -> None:
+def test_ray_writes_the_files_of_a_serial_run(
+    serial_grid: Path,
+    tiny_config: Path,
+    collected: Path,
+    tiny_sac_config: Path,
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
     import ray
 
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
@@ -175,6 +186,23 @@ def test_ray_writes_the_files_of_a_serial_run(serial_grid: Path, tiny_config: Pa
         out = tmp_path / "ray"
         pipeline.run(out, preset="tiny", config=tiny_config, progress_bar=False, methods=["dora", "cql"], backend="ray")
         _same_files(out, serial_grid)
+
+        # An interrupted collection task goes on from its checkpoint on Ray as it does here. The checkpoint's torch
+        # generator is moved on, so that only a task that really went on from it gives these data.
+        local, remote = tmp_path / "collection_local", tmp_path / "collection_ray"
+        collect_until_a_step_fails(local, tiny_sac_config, 150, monkeypatch)
+        ckpt = task_checkpoint_path(local, 0)
+        model = load_task_state(ckpt)
+        th.manual_seed(123)
+        save_task_state(model, ckpt, read_task_settings(ckpt))
+        shutil.copytree(local, remote)
+        args = ("DoraPendulumGravity-v0",)
+        kwargs = {"tasks": [0], "config": tiny_sac_config, "progress_bar": False}
+        collect(*args, local, **kwargs)
+        collect(*args, remote, backend=RayBackend(threads=1), **kwargs)
+        checksums = [load_task_dataset(folder / "task_00").meta["checksum"] for folder in (local, remote, collected)]
+        assert checksums[0] == checksums[1] != checksums[2]
+        assert sorted(p.name for p in remote.iterdir()) == ["task_00"]  # the checkpoints removed at home
 
         # A job's early files (a training's checkpoints) land while it runs and stay when it then fails.
         ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])

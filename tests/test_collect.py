@@ -1,18 +1,29 @@
-"""SAC behaviour-data collection: end to end through both storages, determinism, resume after interruption."""
+"""SAC behaviour-data collection: end to end through both storages, determinism, resume after interruption (of a
+whole run, and of a task from its checkpoint)."""
 
 from __future__ import annotations
 
+import os
+import pickle
 import signal
 import subprocess
 import sys
 import time
 from pathlib import Path
 
+import gymnasium as gym
 import numpy as np
 import pytest
+import torch as th
+from conftest import collect_until_a_step_fails
+from stable_baselines3 import SAC
+from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.common.vec_env import DummyVecEnv
 
+from sb3_dora.checkpoint import TrainingInterrupted, previous_path
 from sb3_dora.data import MultiTaskDataset, load_task_dataset, load_task_datasets
-from sb3_dora.data.collect import collect, sac_hyperparams
+from sb3_dora.data.collect import TransitionRecorder, collect, sac_hyperparams
+from sb3_dora.data.sac_checkpoint import dumps_env, load_task_state, task_checkpoint_path
 from sb3_dora.data.storage import DatasetError, checksum
 
 
@@ -122,6 +133,97 @@ def test_resume_after_an_interrupted_run(collected: Path, tiny_sac_config: Path,
         assert (out / name / "meta.json").stat().st_mtime_ns == mtime
     for reference, again in zip(load_task_datasets(collected), tasks[:2], strict=True):
         assert again.meta["checksum"] == reference.meta["checksum"]
+
+
+def _same_as_uninterrupted(out: Path, collected: Path) -> None:
+    """Task 0 in ``out`` has the data and the behaviour policy of the uninterrupted collection, and its checkpoints
+    are gone."""
+    reference, again = load_task_dataset(collected / "task_00"), load_task_dataset(out / "task_00")
+    assert again.meta["checksum"] == reference.meta["checksum"]
+    a = SAC.load(out / "task_00" / "sac_model.zip", device="cpu").policy.state_dict()
+    b = SAC.load(collected / "task_00" / "sac_model.zip", device="cpu").policy.state_dict()
+    assert all(th.equal(a[k], b[k]) for k in b)
+    assert not (out / "checkpoints").exists()
+
+
+@pytest.mark.parametrize(
+    ("crash", "damaged"),
+    [(60, False), (150, False), (150, True)],
+    ids=["among-the-random-steps", "after-learning-starts", "current-checkpoint-damaged"],
+)
+def test_an_interrupted_task_goes_on_from_its_checkpoint_to_the_same_data(
+    crash: int,
+    damaged: bool,
+    collected: Path,
+    tiny_sac_config: Path,
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    # learning_starts is 100: the crash at step 60 comes in the random actions, the one at step 150 after SAC's
+    # gradient steps began. Checkpoints are written at SAC steps 40, 80 and 120.
+    out = tmp_path / "data"
+    collect_until_a_step_fails(out, tiny_sac_config, crash, monkeypatch)
+    ckpt = task_checkpoint_path(out, 0)
+    assert not (out / "task_00").exists()
+    assert load_task_state(ckpt).num_timesteps == (crash - 1) // 40 * 40
+    if damaged:  # a checkpoint cut short, as a full disk leaves it: the previous one (step 80) is used
+        ckpt.write_bytes(ckpt.read_bytes()[:1000])
+    collect("DoraPendulumGravity-v0", out, tasks=[0], config=tiny_sac_config, progress_bar=False)
+    err = capsys.readouterr().err
+    resumed_from = previous_path(ckpt) if damaged else ckpt
+    assert f"resuming from checkpoint {resumed_from}" in err
+    assert (f"checkpoint {ckpt} is damaged" in err) == damaged
+    _same_as_uninterrupted(out, collected)
+
+
+def test_sigterm_stops_a_task_with_a_checkpoint_that_other_settings_cannot_resume(
+    collected: Path, tiny_sac_config: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    original, calls = TransitionRecorder.step, []
+
+    def step(self, action):
+        calls.append(1)
+        if len(calls) == 70:
+            os.kill(os.getpid(), signal.SIGTERM)  # the checkpointer's handler records it
+        return original(self, action)
+
+    out = tmp_path / "data"
+    monkeypatch.setattr(TransitionRecorder, "step", step)
+    with pytest.raises(TrainingInterrupted, match=r"SIGTERM after SAC step 70: .*run the same command again") as stop:
+        collect("DoraPendulumGravity-v0", out, tasks=[0], config=tiny_sac_config, progress_bar=False)
+    monkeypatch.setattr(TransitionRecorder, "step", original)
+    assert stop.value.checkpoint == task_checkpoint_path(out, 0)
+    assert load_task_state(stop.value.checkpoint).num_timesteps == 70
+    assert len(calls) == 70  # it stopped before the next step
+
+    with pytest.raises(DatasetError, match=r"checkpoint .*task_00.zip .*other settings \(seed: 0 there, 1 now\)"):
+        collect("DoraPendulumGravity-v0", out, tasks=[0], seed=1, config=tiny_sac_config, progress_bar=False)
+    collect("DoraPendulumGravity-v0", out, tasks=[0], config=tiny_sac_config, progress_bar=False)
+    _same_as_uninterrupted(out, collected)
+
+
+def test_an_env_pickled_with_its_state_goes_on_as_the_original() -> None:
+    def make() -> DummyVecEnv:
+        env = DummyVecEnv([lambda: Monitor(gym.make("DoraCheetahTorso-v0", split="train", task=3))])
+        env.seed(1)
+        env.reset()
+        return env
+
+    env, actions = make(), np.random.default_rng(0).uniform(-1, 1, (1200, 1, 6)).astype(np.float32)
+    for action in actions[:137]:  # mid-episode: positions, velocities, the solver's warm start, the torso's mass
+        env.step(action)
+    copies = {"with its state": pickle.loads(dumps_env(env)), "by EzPickle": pickle.loads(pickle.dumps(env))}
+    ends = 0
+    same = dict.fromkeys(copies, True)
+    for action in actions[137:]:  # 1063 steps: across the end of the episode at 1000 and the reset
+        obs, rewards, dones, _ = env.step(action)
+        ends += int(dones[0])
+        for name, copy in copies.items():
+            obs2, rewards2, _, _ = copy.step(action)
+            same[name] &= np.array_equal(obs, obs2) and np.array_equal(rewards, rewards2)
+    assert ends == 1
+    assert same == {"with its state": True, "by EzPickle": False}
 
 
 def test_rerun_with_other_settings_is_refused(collected: Path, tiny_sac_config: Path) -> None:

@@ -6,7 +6,9 @@ wrapper records each transition exactly as the env produced it (terminated and t
 final observation kept), which is what the replay buffer holds, up to ``n_transitions``.
 
 Tasks run in worker processes with one torch thread each, so the data do not depend on ``n_jobs``. A task is
-written atomically when it is complete; a re-run skips finished tasks and collects the rest.
+written atomically when it is complete; a re-run skips finished tasks and collects the rest. An unfinished task
+writes a checkpoint every N steps or M minutes and on Ctrl-C or SIGTERM (:mod:`sb3_dora.data.sac_checkpoint`),
+and a re-run goes on from it to the data an uninterrupted run gives.
 """
 
 from __future__ import annotations
@@ -24,12 +26,23 @@ import gymnasium as gym
 import numpy as np
 import torch
 from stable_baselines3 import SAC
-from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 from tqdm.auto import tqdm
 
 import nonstationary_envs
 from sb3_dora.backends import Backend, Job, Notify, make_backend, torch_threads
+from sb3_dora.checkpoint import CHECKPOINT_EVERY_MINUTES, CHECKPOINT_EVERY_STEPS, Checkpointer, load_latest
+from sb3_dora.checkpoint import report as report_notes
 from sb3_dora.config import default_config_path, load_hyperparams
+from sb3_dora.data.sac_checkpoint import (
+    CHECKPOINT_DIR,
+    CheckpointBetweenRollouts,
+    check_task_checkpoints,
+    load_task_state,
+    save_task_state,
+    task_checkpoint_files,
+    task_checkpoint_path,
+)
 from sb3_dora.data.storage import (
     META_FILE,
     MODEL_FILE,
@@ -172,8 +185,14 @@ def collect_task(
     hyperparams: dict[str, Any],
     storage: str = "minari",
     report: Callable[[int], None] | None = None,
+    checkpoint: dict[str, Any] | None = None,
+    on_checkpoint: Callable[[Path], None] | None = None,
 ) -> Path:
     """Train SAC on one training task and write its transitions as ``out/task_XX``.
+
+    The task goes on from its checkpoint (``out/checkpoints/task_XX.zip``, else the previous one) when there is
+    one, writes one every ``checkpoint["every_steps"]`` SAC steps or ``checkpoint["every_minutes"]`` and on Ctrl-C
+    or SIGTERM, and removes it once the dataset is written.
 
     :param env_id: a registered family id
     :param task: index of the task in the ``train`` split
@@ -183,16 +202,42 @@ def collect_task(
     :param hyperparams: the env id's entry of the SAC config
     :param storage: ``"minari"`` or ``"npz"``
     :param report: called with the number of new env steps, for progress bars
+    :param checkpoint: ``every_steps`` and ``every_minutes`` (None for none), default 10,000 steps or 10 minutes
+    :param on_checkpoint: called with the checkpoint's path after each checkpoint is written
     :return: the task's folder
+    :raises DatasetError: if the task's checkpoint was written with other settings
     """
     _, policy, sac_kwargs = sac_hyperparams(hyperparams)
     env_kwargs = {"split": "train", "task": int(task)}
-    recorder = TransitionRecorder(gym.make(env_id, **env_kwargs), n_transitions)
     run_seed = task_seed(seed, task)
+    settings = task_settings(env_id, task, n_transitions, seed, hyperparams)
+    check_task_checkpoints(out, task, settings)
+    every = {"every_steps": CHECKPOINT_EVERY_STEPS, "every_minutes": CHECKPOINT_EVERY_MINUTES, **(checkpoint or {})}
+    ckpt = task_checkpoint_path(out, task)
     with torch_threads(1):  # the data do not depend on the backend
-        model = SAC(policy, recorder, seed=run_seed, verbose=0, **sac_kwargs)
-        callback = _ReportProgress(report) if report is not None else None
-        model.learn(total_timesteps=n_transitions, callback=callback, progress_bar=False)
+        model, notes = load_latest(ckpt, load_task_state)
+        report_notes(notes)
+        if model is None:
+            recorder = TransitionRecorder(gym.make(env_id, **env_kwargs), n_transitions)
+            model = SAC(policy, recorder, seed=run_seed, verbose=0, **sac_kwargs)
+        recorder = _recorder(model)
+        checkpointer = Checkpointer(
+            ckpt,
+            save=lambda path: save_task_state(model, path, settings),
+            on_write=on_checkpoint,
+            resume_hint="run the same command again to go on from there.",
+            **every,
+        )
+        callbacks = [CheckpointBetweenRollouts(checkpointer)]
+        if report is not None:
+            callbacks.append(_ReportProgress(report))
+        with checkpointer:
+            model.learn(
+                total_timesteps=n_transitions - model.num_timesteps,
+                callback=CallbackList(callbacks),
+                reset_num_timesteps=False,  # a fresh model resets its env all the same: it has no last observation
+                progress_bar=False,
+            )
     task_info = recorder.env.get_wrapper_attr("task").to_dict()
     task_info["parameter"] = nonstationary_envs.parameter_name(env_id)
     collection = {
@@ -208,7 +253,33 @@ def collect_task(
     meta = build_meta(
         arrays, env_id, env_kwargs, task_info, recorder.observation_space, recorder.action_space, collection
     )
-    return write_task_dataset(out, arrays, meta, storage=storage, extra_files={MODEL_FILE: model.save})
+    folder = write_task_dataset(out, arrays, meta, storage=storage, extra_files={MODEL_FILE: model.save})
+    for path in task_checkpoint_files(task):  # only once the dataset is in place
+        (Path(out) / path).unlink(missing_ok=True)
+    return folder
+
+
+def task_settings(env_id: str, task: int, n_transitions: int, seed: int, hyperparams: dict[str, Any]) -> dict:
+    """:return: what identifies a task's collection, as its checkpoint records it (JSON-compatible)."""
+    return json.loads(
+        json.dumps(
+            {
+                "env": env_id,
+                "task": int(task),
+                "transitions": int(n_transitions),
+                "seed": int(seed),
+                "hyperparameters": hyperparams,
+            }
+        )
+    )
+
+
+def _recorder(model: SAC) -> TransitionRecorder:
+    """:return: the :class:`TransitionRecorder` inside SAC's (vectorised, monitored) env."""
+    env = model.get_env().envs[0]
+    while not isinstance(env, TransitionRecorder):
+        env = env.env
+    return env
 
 
 def _versions() -> dict[str, str]:
@@ -255,7 +326,8 @@ def _check_finished(folder: Path, env_id: str, n_transitions: int, seed: int, hy
 
 
 def _collect_job(root: Path, kwargs: dict[str, Any], notify: Notify) -> None:
-    collect_task(out=root, report=notify.progress, **kwargs)
+    sent = task_checkpoint_files(kwargs["task"])  # a remote worker's checkpoints come home as they are written
+    collect_task(out=root, report=notify.progress, on_checkpoint=lambda _: notify.files(sent), **kwargs)
 
 
 def collect(
@@ -270,6 +342,7 @@ def collect(
     overrides: dict[str, Any] | None = None,
     progress_bar: bool = True,
     backend: Backend | None = None,
+    checkpoint: dict[str, Any] | None = None,
 ) -> list[Path]:
     """Collect one offline dataset per training task (``sb3-dora collect``).
 
@@ -284,8 +357,11 @@ def collect(
     :param overrides: entries replacing the config's (e.g. a preset's smaller ``policy_kwargs``)
     :param progress_bar: show a progress bar over all transitions
     :param backend: where the tasks run (:mod:`sb3_dora.backends`), default ``n_jobs`` local processes
+    :param checkpoint: how often an unfinished task writes its checkpoint: ``every_steps`` SAC steps and
+        ``every_minutes`` (None for none), default 10,000 steps or 10 minutes; an interrupted task goes on from it
     :return: the folders of all requested tasks (collected now or before)
-    :raises ValueError: for bad arguments; :class:`DatasetError` when ``out`` holds other data
+    :raises ValueError: for bad arguments; :class:`DatasetError` when ``out`` holds other data or other settings'
+        checkpoints
     """
     nonstationary_envs.task_set(env_id, "train")  # validates the id
     if storage not in STORAGE_FORMATS:
@@ -312,17 +388,27 @@ def collect(
         if (folder / META_FILE).is_file():
             _check_finished(folder, env_id, n_transitions, seed, hyperparams)
         else:
+            check_task_checkpoints(out, k, task_settings(env_id, k, n_transitions, seed, hyperparams))
             todo.append(k)
     if not todo:
         return list(folders.values())
 
-    kwargs = dict(env_id=env_id, n_transitions=n_transitions, seed=seed, hyperparams=hyperparams, storage=storage)
+    kwargs = dict(
+        env_id=env_id,
+        n_transitions=n_transitions,
+        seed=seed,
+        hyperparams=hyperparams,
+        storage=storage,
+        checkpoint=checkpoint,
+    )
     jobs = [
         Job(
             f"collect task {k}",
             _collect_job,
             args=({**kwargs, "task": k},),
-            writes=(task_dir_name(k),),
+            reads=tuple(task_checkpoint_files(k)),
+            # The dataset lands before the checkpoints' removal (removals land last).
+            writes=(*task_checkpoint_files(k), task_dir_name(k)),
             units=n_transitions,
         )
         for k in todo
@@ -336,4 +422,7 @@ def collect(
     )
     with bar:
         (backend or make_backend("local", min(int(n_jobs), len(jobs)))).run(out, jobs, bar)
+    checkpoints = out / CHECKPOINT_DIR
+    if checkpoints.is_dir() and not any(checkpoints.iterdir()):
+        checkpoints.rmdir()
     return list(folders.values())
