@@ -51,7 +51,7 @@ def main() -> None:
         array = getattr(buffer, name)
         array[:filled] = rng.standard_normal(array[:filled].shape).astype(array.dtype)
     buffer.pos, buffer.full = filled % buffer.buffer_size, filled >= buffer.buffer_size
-    for name, array in recorder.arrays.items():
+    for array in recorder.arrays.values():
         if array.dtype != bool:
             array[:filled] = rng.standard_normal(array[:filled].shape).astype(array.dtype)
     recorder.size = filled
