@@ -164,8 +164,19 @@ def _process_init(threads: int) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides what an interrupt does
 
 
+class JobInterrupted(Exception):
+    """A job in a worker process was stopped by Ctrl-C or SIGTERM (after writing its checkpoint, if it keeps one).
+
+    An ``Exception``, unlike the ``KeyboardInterrupt`` it replaces, so that the pool sends it back to the parent
+    (which raises it there as a ``KeyboardInterrupt`` with the job's message) instead of the worker dying with it.
+    """
+
+
 def _process_job(root: str, job: Job, index: int, queue: Any) -> None:
-    job.fn(Path(root), *job.args, notify=Notify(lambda n: queue.put((index, n))))
+    try:
+        job.fn(Path(root), *job.args, notify=Notify(lambda n: queue.put((index, n))))
+    except KeyboardInterrupt as stop:  # a checkpointer's TrainingInterrupted among them
+        raise JobInterrupted(f"{job.name}: {stop}" if str(stop) else f"{job.name}: interrupted") from None
 
 
 @dataclass
@@ -210,7 +221,10 @@ class ProcessBackend(Backend):
                     drain()
                     for index, result in enumerate(results):
                         if index not in finished and result.ready():
-                            result.get()  # re-raises the job's error here
+                            try:
+                                result.get()  # re-raises the job's error here
+                            except JobInterrupted as stop:  # a worker alone got the signal: the run stops too
+                                raise KeyboardInterrupt(str(stop)) from None
                             finished.add(index)
                             drain()
                             progress.finish(index)
@@ -463,6 +477,7 @@ __all__ = [
     "BACKENDS",
     "Backend",
     "Job",
+    "JobInterrupted",
     "Notify",
     "ProcessBackend",
     "RayBackend",

@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
-from collections.abc import Sequence
+import threading
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 
 from sb3_dora.data.storage import STORAGE_FORMATS, DatasetError, checksum
@@ -304,24 +307,45 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _stop_on_sigterm(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt
+
+
+@contextmanager
+def _sigterm_as_ctrl_c() -> Iterator[None]:
+    """SIGTERM (what ``kill``, schedulers and container runtimes send) stops a command as Ctrl-C does. Without this
+    a command running its jobs in worker processes or on Ray died at once and left its workers running; now its
+    backend stops them, and a worker's training or collection task writes its checkpoint first (inside one, the
+    checkpointer's own handler takes the signal)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGTERM, _stop_on_sigterm)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the command line.
 
     :param argv: the arguments, default ``sys.argv[1:]``
-    :return: the exit code: 0 on success, 1 for invalid data or arguments
+    :return: the exit code: 0 on success, 1 for invalid data or arguments, 130 when interrupted (Ctrl-C, SIGTERM)
     """
     args = build_parser().parse_args(argv)
     try:
-        return args.func(args)
+        with _sigterm_as_ctrl_c():
+            return args.func(args)
     except (DatasetError, ValueError) as error:
         print(f"sb3-dora {args.command}: error: {error}", file=sys.stderr)
         return 1
     except KeyboardInterrupt as interrupt:
-        if str(interrupt):  # a training's TrainingInterrupted: where its checkpoint is
+        if str(interrupt):  # a training's or a collection task's TrainingInterrupted: where its checkpoint is
             print(f"sb3-dora {args.command}: {interrupt}", file=sys.stderr)
         print(
-            f"sb3-dora {args.command}: interrupted; finished tasks are kept (datasets, models, evaluations) and an "
-            "unfinished training goes on from its checkpoint: run the same command to go on.",
+            f"sb3-dora {args.command}: interrupted; finished tasks are kept (datasets, models, evaluations) and "
+            "unfinished trainings and collection tasks go on from their checkpoints: run the same command to go on.",
             file=sys.stderr,
         )
         return 130

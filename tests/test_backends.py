@@ -6,6 +6,7 @@ import dataclasses
 import importlib.util
 import shutil
 import sys
+import threading
 from pathlib import Path
 
 import pandas as pd
@@ -75,6 +76,8 @@ def _write_job(root: Path, name: str, text: str, notify: Notify) -> None:
     notify.files([f"early/{name}.txt"])
     if text == "fail":
         raise RuntimeError(f"job {name} failed")
+    if text == "interrupt":  # as a training or collection task that got SIGTERM stops, after its checkpoint
+        raise KeyboardInterrupt(f"checkpoint written to {name}.zip")
     (root / f"{name}.out").write_text(f"{source} {text} threads={th.get_num_threads()}")
 
 
@@ -106,6 +109,25 @@ def test_a_failing_job_raises_in_the_driver(tmp_path: Path) -> None:
     (tmp_path / "input.txt").write_text("in")
     with pytest.raises(RuntimeError, match="job b failed"):
         ProcessBackend(n_jobs=2).run(tmp_path, _jobs({"a": "x", "b": "fail"}))
+
+
+def test_a_job_interrupted_in_its_worker_stops_the_run_with_its_message(tmp_path: Path) -> None:
+    # A scheduler may signal one worker alone. Its job stopped with a KeyboardInterrupt, which the pool cannot send
+    # back, so the driver waited for that job for ever; now the run stops, with the job's message.
+    (tmp_path / "input.txt").write_text("in")
+    outcome: dict[str, str] = {}
+
+    def run() -> None:
+        try:
+            ProcessBackend(n_jobs=2).run(tmp_path, _jobs({"a": "x", "b": "interrupt"}))
+        except KeyboardInterrupt as stop:
+            outcome["stop"] = str(stop)
+
+    thread = threading.Thread(target=run, daemon=True)
+    thread.start()
+    thread.join(timeout=120)
+    assert not thread.is_alive(), "the driver waited for the interrupted job"
+    assert outcome == {"stop": "job b: checkpoint written to b.zip"}
 
 
 def test_bad_backend_settings_are_named() -> None:

@@ -88,7 +88,10 @@ def test_same_seed_same_data_in_workers_and_npz(collected: Path, tiny_sac_config
     )
 
 
-def test_resume_after_an_interrupted_run(collected: Path, tiny_sac_config: Path, tmp_path: Path) -> None:
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM], ids=["ctrl-c", "sigterm"])
+def test_resume_after_an_interrupted_run(
+    signum: signal.Signals, collected: Path, tiny_sac_config: Path, tmp_path: Path
+) -> None:
     out = tmp_path / "data"
     command = [
         sys.executable,
@@ -113,7 +116,7 @@ def test_resume_after_an_interrupted_run(collected: Path, tiny_sac_config: Path,
         assert process.poll() is None, process.communicate()
         assert time.monotonic() < deadline, "no task finished in time"
         time.sleep(0.05)
-    process.send_signal(signal.SIGINT)  # Ctrl-C
+    process.send_signal(signum)  # SIGTERM to the command alone: it stops its workers as Ctrl-C does
     _, stderr = process.communicate(timeout=60)
     assert process.returncode in (0, 130), stderr
     if process.returncode == 130:
