@@ -215,7 +215,7 @@ def collect_task(
     every = {"every_steps": CHECKPOINT_EVERY_STEPS, "every_minutes": CHECKPOINT_EVERY_MINUTES, **(checkpoint or {})}
     ckpt = task_checkpoint_path(out, task)
     with torch_threads(1):  # the data do not depend on the backend
-        model, notes = load_latest(ckpt, load_task_state)
+        model, notes = load_latest(ckpt, lambda path: load_task_state(path, device=sac_kwargs.get("device", "auto")))
         report_notes(notes)
         if model is None:
             recorder = TransitionRecorder(gym.make(env_id, **env_kwargs), n_transitions)

@@ -16,7 +16,9 @@ rest of the run depends on, so that a resumed task gives the data an uninterrupt
 - ``settings.json``: what the task was collected with, checked before a resume.
 
 A checkpoint is written between two of SAC's rollouts (after a step's transition and its gradient step, before
-the next action is drawn), the one point at which SAC's whole state is in these objects.
+the next action is drawn), the one point at which SAC's whole state is in these objects. The resumed data are
+identical on a CPU (tested); on a GPU some kernels are not deterministic, so a resumed task there goes on
+correctly but not bit for bit.
 
 Not covered: ``use_sde`` (gSDE's exploration matrix is redrawn on load, so a resumed run with it is not the same
 as an uninterrupted one; the packaged config does not use it).
@@ -85,6 +87,7 @@ def dumps_env(env: VecEnv) -> bytes:
 def _random_states(model: SAC) -> dict[str, Any]:
     return {
         "torch": torch.get_rng_state(),
+        "torch_cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_initialized() else None,
         "numpy": np.random.get_state(),
         "python": random.getstate(),
         "action_space": model.action_space.np_random.bit_generator.state,
@@ -93,6 +96,8 @@ def _random_states(model: SAC) -> dict[str, Any]:
 
 def _set_random_states(model: SAC, states: dict[str, Any]) -> None:
     torch.set_rng_state(states["torch"])
+    if states.get("torch_cuda") is not None and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(states["torch_cuda"])
     np.random.set_state(states["numpy"])
     random.setstate(states["python"])
     model.action_space.np_random.bit_generator.state = states["action_space"]
@@ -117,11 +122,11 @@ def save_task_state(model: SAC, path: str | os.PathLike, settings: dict[str, Any
         archive.writestr("random.pkl", pickle.dumps(_random_states(model), protocol=pickle.HIGHEST_PROTOCOL))
 
 
-def load_task_state(path: str | os.PathLike, device: str = "cpu") -> SAC:
+def load_task_state(path: str | os.PathLike, device: str = "auto") -> SAC:
     """Read a collection task's state back: SAC with its replay buffer and env, and the random states as they were.
 
     :param path: a zip from :func:`save_task_state`
-    :param device: the torch device of the model
+    :param device: the torch device of the model (``"auto"``, SAC's default: a GPU when there is one)
     :return: the model, ready for ``learn(..., reset_num_timesteps=False)``
     """
     with zipfile.ZipFile(path) as archive:
@@ -164,7 +169,7 @@ def check_task_checkpoints(out: str | os.PathLike, task: int, settings: dict[str
         )
         raise DatasetError(
             f"The checkpoint {candidate} of an unfinished task was written with other settings ({differ}): use "
-            f"another --out, or delete {path.parent} to collect these tasks from the beginning."
+            f"another --out, or delete {path} and {previous_path(path)} to collect this task from the beginning."
         )
 
 
