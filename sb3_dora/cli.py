@@ -313,10 +313,11 @@ def _stop_on_sigterm(signum: int, frame: object) -> None:
 
 @contextmanager
 def _sigterm_as_ctrl_c() -> Iterator[None]:
-    """SIGTERM (what ``kill``, schedulers and container runtimes send) stops a command as Ctrl-C does. Without this
-    a command running its jobs in worker processes or on Ray died at once and left its workers running; now its
-    backend stops them, and a worker's training or collection task writes its checkpoint first (inside one, the
-    checkpointer's own handler takes the signal)."""
+    """SIGTERM (what ``kill``, schedulers and container runtimes send) stops a command as Ctrl-C does, so that its
+    backend stops the jobs it runs elsewhere (worker processes are sent SIGTERM, and each training or collection
+    task writes its checkpoint first; Ray tasks are cancelled) instead of the command dying at once and leaving
+    them running. Inside a training or collection task of this process the checkpointer's own handler takes the
+    signal."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
