@@ -27,6 +27,7 @@ import os
 import shutil
 import signal
 import tempfile
+import threading
 import time
 import uuid
 import warnings
@@ -374,7 +375,12 @@ class RayBackend(Backend):
         started = not ray.is_initialized()
         if started:
             options = {"num_cpus": self.num_cpus} if self.address is None else {}
+            sigterm = signal.getsignal(signal.SIGTERM)
             ray.init(address=self.address, include_dashboard=False, log_to_driver=False, **options)
+            if sigterm is not None and threading.current_thread() is threading.main_thread():
+                # ray.init makes SIGTERM exit the process at once; the command's own handling (that of Ctrl-C:
+                # cancel the tasks, land the checkpoints that came back, exit 130 with its message) stays.
+                signal.signal(signal.SIGTERM, sigterm)
         try:
             self._check_resources(ray, jobs)
             self._run(ray, Queue(), root, jobs, _Progress(jobs, bar))

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import importlib.util
 import shutil
+import signal
 import sys
 import threading
 from pathlib import Path
@@ -244,3 +245,23 @@ def test_ray_writes_the_files_of_a_serial_run(
         assert not (tmp_path / "early" / "c.txt").exists() and not (tmp_path / "early" / "d.txt").exists()
     finally:
         ray.shutdown()
+
+
+@pytest.mark.skipif(not HAS_RAY, reason="Ray is an optional extra: pip install 'sb3-dora[ray]'")
+def test_a_ray_the_backend_starts_keeps_the_commands_sigterm_handling(tmp_path: Path) -> None:
+    # ray.init makes SIGTERM exit the process at once. The command's own handler (stop as on Ctrl-C: cancel the
+    # tasks, land the checkpoints that came back, exit 130) must stay in place.
+    import ray
+
+    def handler(signum: int, frame: object) -> None:
+        raise KeyboardInterrupt
+
+    ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
+    previous = signal.signal(signal.SIGTERM, handler)
+    try:
+        (tmp_path / "input.txt").write_text("in")
+        RayBackend(threads=1, num_cpus=1).run(tmp_path, _jobs({"a": "x"}))
+        assert signal.getsignal(signal.SIGTERM) is handler
+        assert (tmp_path / "a.out").read_text() == "in x threads=1"
+    finally:
+        signal.signal(signal.SIGTERM, previous)
