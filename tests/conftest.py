@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import gymnasium as gym
@@ -87,25 +89,41 @@ def tiny_sac_config(tmp_path_factory: pytest.TempPathFactory) -> Path:
 CHECKPOINT_EVERY_40 = {"every_steps": 40, "every_minutes": None}
 
 
-def collect_until_a_step_fails(out: Path, config: Path, step: int, monkeypatch: pytest.MonkeyPatch) -> None:
-    """Collect Pendulum-gravity's task 0 with a checkpoint every 40 SAC steps until its ``step``-th env step crashes
-    it, then put the env's step back."""
-    from sb3_dora.data.collect import TransitionRecorder, collect
+@contextmanager
+def acting_at_env_step(monkeypatch: pytest.MonkeyPatch, step: int, act: Callable[[], None]) -> Iterator[list[int]]:
+    """Within the block, the collection's ``step``-th env step calls ``act`` first (a crash, a signal).
+
+    :return: the list of the env steps taken so far, one entry each
+    """
+    from sb3_dora.data.collect import TransitionRecorder
 
     original, calls = TransitionRecorder.step, []
 
-    def failing(self, action):
+    def acting(self, action):
         calls.append(1)
         if len(calls) == step:
-            raise RuntimeError("simulated crash")
+            act()
         return original(self, action)
 
-    monkeypatch.setattr(TransitionRecorder, "step", failing)
-    with pytest.raises(RuntimeError, match="simulated crash"):
+    monkeypatch.setattr(TransitionRecorder, "step", acting)
+    try:
+        yield calls
+    finally:
+        monkeypatch.setattr(TransitionRecorder, "step", original)
+
+
+def collect_until_a_step_fails(out: Path, config: Path, step: int, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Collect Pendulum-gravity's task 0 with a checkpoint every 40 SAC steps until its ``step``-th env step crashes
+    it."""
+    from sb3_dora.data.collect import collect
+
+    def crash() -> None:
+        raise RuntimeError("simulated crash")
+
+    with acting_at_env_step(monkeypatch, step, crash), pytest.raises(RuntimeError, match="simulated crash"):
         collect(
             "DoraPendulumGravity-v0", out, tasks=[0], config=config, progress_bar=False, checkpoint=CHECKPOINT_EVERY_40
         )
-    monkeypatch.setattr(TransitionRecorder, "step", original)
 
 
 @pytest.fixture(scope="session")

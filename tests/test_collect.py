@@ -15,14 +15,14 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
-from conftest import collect_until_a_step_fails
+from conftest import acting_at_env_step, collect_until_a_step_fails
 from stable_baselines3 import SAC
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from sb3_dora.checkpoint import TrainingInterrupted, previous_path
 from sb3_dora.data import MultiTaskDataset, load_task_dataset, load_task_datasets
-from sb3_dora.data.collect import TransitionRecorder, collect, sac_hyperparams
+from sb3_dora.data.collect import collect, sac_hyperparams
 from sb3_dora.data.sac_checkpoint import dumps_env, load_task_state, task_checkpoint_path
 from sb3_dora.data.storage import DatasetError, checksum
 
@@ -183,19 +183,15 @@ def test_an_interrupted_task_goes_on_from_its_checkpoint_to_the_same_data(
 def test_sigterm_stops_a_task_with_a_checkpoint_that_other_settings_cannot_resume(
     collected: Path, tiny_sac_config: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    original, calls = TransitionRecorder.step, []
-
-    def step(self, action):
-        calls.append(1)
-        if len(calls) == 70:
-            os.kill(os.getpid(), signal.SIGTERM)  # the checkpointer's handler records it
-        return original(self, action)
+    def sigterm() -> None:
+        os.kill(os.getpid(), signal.SIGTERM)  # the checkpointer's handler records it
 
     out = tmp_path / "data"
-    monkeypatch.setattr(TransitionRecorder, "step", step)
-    with pytest.raises(TrainingInterrupted, match=r"SIGTERM after SAC step 70: .*run the same command again") as stop:
+    with (
+        acting_at_env_step(monkeypatch, 70, sigterm) as calls,
+        pytest.raises(TrainingInterrupted, match=r"SIGTERM after SAC step 70: .*run the same command again") as stop,
+    ):
         collect("DoraPendulumGravity-v0", out, tasks=[0], config=tiny_sac_config, progress_bar=False)
-    monkeypatch.setattr(TransitionRecorder, "step", original)
     assert stop.value.checkpoint == task_checkpoint_path(out, 0)
     assert load_task_state(stop.value.checkpoint).num_timesteps == 70
     assert len(calls) == 70  # it stopped before the next step

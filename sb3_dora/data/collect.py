@@ -49,6 +49,7 @@ from sb3_dora.data.storage import (
     STORAGE_FORMATS,
     DatasetError,
     build_meta,
+    describe_differences,
     task_dir_name,
     write_task_dataset,
 )
@@ -218,9 +219,9 @@ def collect_task(
         model, notes = load_latest(ckpt, lambda path: load_task_state(path, device=sac_kwargs.get("device", "auto")))
         report_notes(notes)
         if model is None:
-            recorder = TransitionRecorder(gym.make(env_id, **env_kwargs), n_transitions)
-            model = SAC(policy, recorder, seed=run_seed, verbose=0, **sac_kwargs)
-        recorder = _recorder(model)
+            env = TransitionRecorder(gym.make(env_id, **env_kwargs), n_transitions)
+            model = SAC(policy, env, seed=run_seed, verbose=0, **sac_kwargs)
+        recorder = _recorder(model)  # SAC's env wraps it; a resumed model's is the checkpoint's
         checkpointer = Checkpointer(
             ckpt,
             save=lambda path: save_task_state(model, path, settings),
@@ -316,9 +317,8 @@ def _check_finished(folder: Path, env_id: str, n_transitions: int, seed: int, hy
         "hyperparameters": meta["collection"]["hyperparameters"],
     }
     now = {"env": env_id, "transitions": n_transitions, "seed": seed, "hyperparameters": hyperparams}
-    differ = {key: (before[key], now[key]) for key in now if before[key] != now[key]}
-    if differ:
-        details = "; ".join(f"{key}: {old!r} there, {new!r} now" for key, (old, new) in differ.items())
+    details = describe_differences(before, now)
+    if details:
         raise DatasetError(
             f"{folder} was collected with other settings ({details}): use another --out, or delete {folder} "
             "to collect it again."

@@ -43,7 +43,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_dora.checkpoint import Checkpointer, previous_path
-from sb3_dora.data.storage import DatasetError, task_dir_name
+from sb3_dora.data.storage import DatasetError, describe_differences, task_dir_name
 
 #: The folder of a dataset folder that holds its unfinished tasks' checkpoints.
 CHECKPOINT_DIR = "checkpoints"
@@ -162,13 +162,9 @@ def check_task_checkpoints(out: str | os.PathLike, task: int, settings: dict[str
         before = read_task_settings(candidate)
         if before is None or before == settings:
             continue
-        differ = "; ".join(
-            f"{key}: {before.get(key)!r} there, {settings.get(key)!r} now"
-            for key in sorted(set(before) | set(settings))
-            if before.get(key) != settings.get(key)
-        )
         raise DatasetError(
-            f"The checkpoint {candidate} of an unfinished task was written with other settings ({differ}): use "
+            f"The checkpoint {candidate} of an unfinished task was written with other settings "
+            f"({describe_differences(before, settings)}): use "
             f"another --out, or delete {path} and {previous_path(path)} to collect this task from the beginning."
         )
 

@@ -44,6 +44,15 @@ class DatasetError(ValueError):
     """An offline dataset is missing, damaged or inconsistent; the message says which file and how to fix it."""
 
 
+def describe_differences(before: dict[str, Any], now: dict[str, Any]) -> str:
+    """:return: the settings that differ, ``"key: old there, new now; ..."`` (empty when none do), for the messages
+    that refuse to mix data or resume from a checkpoint collected otherwise."""
+    keys = [*now, *(key for key in before if key not in now)]
+    return "; ".join(
+        f"{key}: {before.get(key)!r} there, {now.get(key)!r} now" for key in keys if before.get(key) != now.get(key)
+    )
+
+
 def task_dir_name(index: int) -> str:
     """:return: the folder name of a task's dataset, ``task_XX``."""
     return f"task_{index:02d}"
