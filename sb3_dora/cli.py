@@ -10,7 +10,7 @@ from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 
-from sb3_dora.data.storage import STORAGE_FORMATS, DatasetError, checksum
+from sb3_dora.data.storage import BEHAVIOUR_DESIGNS, STORAGE_FORMATS, DatasetError, checksum
 
 #: ``--device``'s help: where the trainings run.
 DEVICE_HELP = (
@@ -48,6 +48,7 @@ def _cmd_collect(args: argparse.Namespace) -> int:
         progress_bar=not args.no_progress,
         backend=backend,
         checkpoint=_checkpoint(args),
+        design=args.design,
     )
     print(
         f"{len(folders)} task dataset(s) in {Path(args.out).resolve()}: inspect them with `sb3-dora inspect {args.out}`"
@@ -211,6 +212,13 @@ def build_parser() -> argparse.ArgumentParser:
     collect.add_argument("--n-jobs", type=int, default=1, help="tasks collected at once (local processes or Ray)")
     collect.add_argument("--seed", type=int, default=0)
     collect.add_argument("--storage", choices=STORAGE_FORMATS, default="minari")
+    collect.add_argument(
+        "--design",
+        choices=BEHAVIOUR_DESIGNS,
+        default=BEHAVIOUR_DESIGNS[0],
+        help="behaviour design: per-task (one SAC run per task, the paper's) or shared (one SAC run over all the "
+        "tasks, the task redrawn every episode, so that the task does not identify the behaviour policy)",
+    )
     collect.add_argument("--config", default=None, help="rl-zoo SAC config (default: zoo_configs/sac.yml)")
     collect.add_argument("--no-progress", action="store_true", help="no progress bar")
     collect.add_argument(

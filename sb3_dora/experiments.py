@@ -354,6 +354,8 @@ def experiment_report(out: Path, name: str, settings: dict[str, Any], trained_as
     diagnostics_file = out / "diagnostics.json"
     diagnostics = json.loads(diagnostics_file.read_text()) if diagnostics_file.is_file() else {}
     figure_lines = _figure(out, name, spec, table, settings["env_id"])
+    methods = list(dict.fromkeys(trained_as.values()))
+    figure_lines += pipeline.curves_section(out, settings, settings["seeds"], methods, name=f"{name}_curves")
     markdown = experiment_markdown(name, spec, table, settings, diagnostics, figure_lines)
     return pipeline._write_atomic(out / f"{name}.md", markdown)
 

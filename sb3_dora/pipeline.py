@@ -10,6 +10,7 @@ A run lives in one folder::
     DIR/logs/METHOD/seed_S/               training losses: progress.csv, and TensorBoard events if installed
     DIR/eval/METHOD/seed_S_episodes.csv   one row per evaluation episode
     DIR/eval/METHOD/seed_S_trace.csv      z at every evaluation step (the figures' and diagnostics' input)
+    DIR/curves/METHOD/seed_S.csv          the learning curve, when the preset asks for one (``curve:``)
     DIR/results.csv                       every method's and seed's episodes, with normalised returns
     DIR/report.md                         the paper's table (a row per method), the diagnostics, the figures
     DIR/diagnostics.json                  the encoder diagnostics as numbers, per method and seed
@@ -38,6 +39,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pandas as pd
 import yaml
 from stable_baselines3.common.logger import configure
@@ -47,6 +49,7 @@ from sb3_dora.atomic import written_atomically
 from sb3_dora.backends import DEFAULT_THREADS, Backend, Job, Notify, SerialBackend, make_backend
 from sb3_dora.checkpoint import CHECKPOINT_EVERY_MINUTES, CHECKPOINT_EVERY_STEPS
 from sb3_dora.config import default_config_path, load_hyperparams
+from sb3_dora.data.storage import BEHAVIOUR_DESIGNS
 
 RUN_FILE = "run.json"
 #: Checkpoint frequency of the trainings (a preset's ``checkpoint:`` and the command line replace it; not part
@@ -250,7 +253,7 @@ def resolve_settings(
     if preset not in presets:
         raise ValueError(f"Unknown preset {preset!r}: {config_path} defines {', '.join(presets) or 'none'}.")
     chosen = copy.deepcopy(presets[preset])
-    keys = {"env", "seeds", "methods", "method_overrides", "collect", "dora", "evaluate", "checkpoint"}
+    keys = {"env", "seeds", "methods", "method_overrides", "collect", "dora", "evaluate", "checkpoint", "curve"}
     unknown = sorted(set(chosen) - keys)
     if unknown:
         raise ValueError(f"Preset {preset!r} has unknown keys {unknown}: use {', '.join(sorted(keys))}.")
@@ -269,9 +272,15 @@ def resolve_settings(
     n_timesteps = int(float(dora.pop("n_timesteps")))
     dora.pop("dataset", None)  # the run's own data folder replaces it
     collect = dict(chosen.get("collect") or {})
-    unknown = sorted(set(collect) - {"tasks", "transitions", "sac"})
+    unknown = sorted(set(collect) - {"tasks", "transitions", "sac", "design"})
     if unknown:
-        raise ValueError(f"Preset {preset!r}: unknown collect keys {unknown}; use tasks, transitions, sac.")
+        raise ValueError(f"Preset {preset!r}: unknown collect keys {unknown}; use tasks, transitions, sac, design.")
+    if collect.get("design", BEHAVIOUR_DESIGNS[0]) not in BEHAVIOUR_DESIGNS:
+        raise ValueError(
+            f"Preset {preset!r}: unknown behaviour design {collect['design']!r}; use one of "
+            f"{', '.join(BEHAVIOUR_DESIGNS)}."
+        )
+    curve = _curve_settings(preset, chosen.get("curve"))
     evaluate = {"protocols": ["iid", "ood", "ns50"], "n_episodes": 1, **(chosen.get("evaluate") or {})}
     seeds = [int(s) for s in (seeds if seeds is not None else chosen.get("seeds", [0]))]
     if not seeds:
@@ -288,7 +297,7 @@ def resolve_settings(
     if unknown:
         raise ValueError(f"Preset {preset!r}: method_overrides names unknown method(s) {', '.join(unknown)}.")
     resolved = {name: merge(entries, overrides.get(name) or {}) for name, entries in resolved.items()}
-    return {
+    settings = {
         "env_id": env_id,
         "preset": preset,
         "seeds": seeds,
@@ -299,6 +308,34 @@ def resolve_settings(
         "n_timesteps": n_timesteps,
         "evaluate": evaluate,
     }
+    if curve is not None:  # only then: the run folders of presets without curves keep their identity
+        settings["curve"] = curve
+    return settings
+
+
+#: Keys of a preset's ``curve:`` and their defaults (``eval_every_steps`` has none).
+CURVE_DEFAULTS = {"protocols": ["iid"], "n_episodes": 1}
+
+
+def _curve_settings(preset: str, curve: dict[str, Any] | None) -> dict[str, Any] | None:
+    """A preset's learning-curve settings, checked, with their defaults (None when it asks for no curve)."""
+    from sb3_dora.evaluation import PROTOCOLS
+
+    if curve is None:
+        return None
+    unknown = sorted(set(curve) - {"eval_every_steps", *CURVE_DEFAULTS})
+    if unknown:
+        raise ValueError(
+            f"Preset {preset!r}: unknown curve keys {unknown}; use eval_every_steps, protocols, n_episodes."
+        )
+    curve = {**CURVE_DEFAULTS, **curve}
+    every = curve.get("eval_every_steps")
+    if isinstance(every, bool) or not isinstance(every, int) or every < 1:
+        raise ValueError(f"Preset {preset!r}: curve.eval_every_steps must be a positive integer, got {every!r}.")
+    bad = [p for p in curve["protocols"] if p not in PROTOCOLS]
+    if bad or not curve["protocols"]:
+        raise ValueError(f"Preset {preset!r}: unknown curve protocols {bad}; use some of {', '.join(PROTOCOLS)}.")
+    return curve
 
 
 #: The optional packages the report needs: import name -> (what needs it, the extra that installs it).
@@ -389,6 +426,7 @@ def collect_stage(
     collect(
         settings["env_id"],
         out / "data",
+        design=spec.get("design", BEHAVIOUR_DESIGNS[0]),
         tasks=spec.get("tasks"),
         transitions=spec.get("transitions"),
         n_jobs=n_jobs,
@@ -408,6 +446,11 @@ def model_path(out: Path, method: str, seed: int) -> Path:
 def log_path(out: Path, method: str, seed: int) -> Path:
     """:return: the folder of one training's logs (``progress.csv``, TensorBoard events when installed)."""
     return out / "logs" / method / f"seed_{seed}"
+
+
+def curve_path(out: Path, method: str, seed: int) -> Path:
+    """:return: where the run keeps the learning curve of one method and seed (when its settings ask for one)."""
+    return out / "curves" / method / f"seed_{seed}.csv"
 
 
 def checkpoint_path(out: Path, method: str, seed: int) -> Path:
@@ -460,6 +503,7 @@ def train_stage(
     remaining = n_timesteps - model.num_timesteps
     model.learn(
         max(remaining, 0),
+        callback=_curve_callback(out, settings, method, seed),
         reset_num_timesteps=False,
         progress_bar=progress_bar,
         checkpoint_path=ckpt,
@@ -470,6 +514,28 @@ def train_stage(
     ckpt.unlink(missing_ok=True)
     previous_path(ckpt).unlink(missing_ok=True)
     return path
+
+
+def _curve_callback(out: Path, settings: dict[str, Any], method: str, seed: int) -> Any:
+    """The training's learning-curve callback (:mod:`sb3_dora.curves`), or None when the settings ask for none.
+    Its returns are normalised by the whole run's data, as the final evaluation's are."""
+    from sb3_dora.curves import LearningCurveCallback
+    from sb3_dora.data.dataset import MultiTaskDataset
+
+    spec = settings.get("curve")
+    if spec is None:
+        return None
+    return LearningCurveCallback(
+        settings["env_id"],
+        spec["eval_every_steps"],
+        MultiTaskDataset.load(out / "data").return_range(),
+        protocols=spec["protocols"],
+        n_episodes=int(spec["n_episodes"]),
+        seed=seed,
+        label=method,
+        path=curve_path(out, method, seed),
+        max_episode_steps=settings["evaluate"].get("max_episode_steps"),
+    )
 
 
 def eval_paths(out: Path, method: str, seed: int) -> tuple[Path, Path]:
@@ -537,7 +603,8 @@ def _stages_job(
     """A backend's job: the stages of one method and seed (a training's checkpoints and logs are sent home as
     they are written, where the backend runs remotely)."""
     if "train" in stages:
-        sent = [str(log_path(Path(), method, seed)), *_checkpoint_files(method, seed)]
+        logs, curve = str(log_path(Path(), method, seed)), str(curve_path(Path(), method, seed))
+        sent = [logs, curve, *_checkpoint_files(method, seed)]
         train_stage(root, settings, method, seed, progress_bar, checkpoint, on_checkpoint=lambda _: notify.files(sent))
     if "evaluate" in stages:
         evaluate_stage(root, settings, method, seed, progress_bar)
@@ -578,8 +645,8 @@ def stage_jobs(
             todo = tuple(stage for stage in RUN_STAGES if stage in stages and not finished[stage].is_file())
             if not todo:
                 continue
-            logs = str(log_path(Path(), method, seed))
-            training = (logs, *_checkpoint_files(method, seed), model) if "train" in todo else ()
+            logs, curve = str(log_path(Path(), method, seed)), str(curve_path(Path(), method, seed))
+            training = (logs, curve, *_checkpoint_files(method, seed), model) if "train" in todo else ()
             evaluation = (trace, episodes) if "evaluate" in todo else ()
             gpus = 1.0 if str(method_settings(settings, method).get("device", device)).startswith("cuda") else 0.0
             jobs.append(
@@ -587,7 +654,7 @@ def stage_jobs(
                     f"{'+'.join(todo)} {method} seed {seed}",
                     _stages_job,
                     args=(todo, settings, method, seed, progress_bar, checkpoint),
-                    reads=("data", logs, *_checkpoint_files(method, seed), model),
+                    reads=("data", logs, curve, *_checkpoint_files(method, seed), model),
                     writes=training + evaluation,
                     gpus=gpus,
                 )
@@ -765,7 +832,65 @@ def report_stage(
     _tracking_figure({m: traces[m, seeds[0]] for m in methods}, figures, env_id)
     _write_atomic(out / "diagnostics.json", json.dumps(diagnostics, indent=2))
     markdown = _report_markdown(settings, seeds, methods, results, table, diagnostics, figures, policies is not None)
-    return _write_atomic(out / "report.md", markdown)
+    return _write_atomic(out / "report.md", markdown + "\n".join(curves_section(out, settings, seeds, methods)))
+
+
+def read_curves(out: Path, seeds: Sequence[int], methods: Sequence[str]) -> pd.DataFrame | None:
+    """:return: the learning curves of these methods and seeds, one frame (None when the run has none)."""
+    from sb3_dora.curves import read_curve
+
+    frames = [read_curve(curve_path(out, m, s)) for m in methods for s in seeds if curve_path(out, m, s).is_file()]
+    return pd.concat(frames, ignore_index=True) if frames else None
+
+
+def curves_section(
+    out: Path, settings: dict[str, Any], seeds: Sequence[int], methods: Sequence[str], name: str = "learning_curves"
+) -> list[str]:
+    """The report's learning-curve section: the figure (``figures/NAME.png``), the intervals behind it
+    (``figures/NAME.csv``) and the crossing points against ``cql`` (no lines when the run has no curves).
+
+    :return: the section's markdown lines
+    """
+    from sb3_dora import plotting
+    from sb3_dora.curves import crossing_points, curve_intervals
+
+    curves = read_curves(out, seeds, methods)
+    if curves is None:
+        return []
+    intervals = curve_intervals(curves)
+    figures = out / "figures"
+    _write_csv(intervals, figures / f"{name}.csv")
+    title = f"{settings['env_id']} ({settings['collect'].get('design', BEHAVIOUR_DESIGNS[0])} behaviour data)"
+    plotting.plot_learning_curves(intervals, figures / f"{name}.png", title)
+    spec = settings.get("curve") or {}
+    lines = [
+        "## Learning curves",
+        "",
+        f"Every {spec.get('eval_every_steps', '?')} gradient steps each training evaluated itself on "
+        f"{', '.join(spec.get('protocols', []))} ({spec.get('n_episodes', 1)} episode(s) per test task, the final "
+        "evaluation's seeds): the interquartile mean of the normalised return over seeds x tasks with its 95% "
+        "stratified-bootstrap interval.",
+        "",
+        f"![Learning curves](figures/{name}.png)",
+        "",
+    ]
+    if "cql" not in set(intervals["method"]):
+        return [*lines, "No `cql` curve in this run: no crossing points.", ""]
+    points = crossing_points(intervals, reference="cql")
+    lines += [
+        "Crossing points: the first evaluated step at which a method's interval lies wholly above `cql`'s (its "
+        "lower end above `cql`'s upper end); `-` where it never does. `above at end`: at the last step.",
+        "",
+        "| protocol | method | first above cql | above at end | IQM at end | cql's IQM at end |",
+        "|---|---|---|---|---|---|",
+    ]
+    for row in points.itertuples():
+        first = "-" if np.isnan(row.first_above) else f"{int(row.first_above)}"
+        lines.append(
+            f"| {row.protocol} | {row.method} | {first} | {'yes' if row.above_at_end else 'no'} | {row.iqm:.1f} | "
+            f"{row.reference_iqm:.1f} |"
+        )
+    return [*lines, ""]
 
 
 #: The learners of the paper's Table 7, as methods of the registry.

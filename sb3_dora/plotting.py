@@ -245,3 +245,29 @@ def plot_study_bars(table: pd.DataFrame, path: str | os.PathLike, title: str = "
     ax.set(ylabel="normalised return", title=title)
     ax.legend(fontsize="small")
     return _save(fig, path)
+
+
+def plot_learning_curves(intervals: pd.DataFrame, path: str | os.PathLike, title: str = "") -> Path:
+    """Learning curves: normalised return against gradient steps, a panel per protocol and a line per method,
+    the interquartile mean over seeds x tasks with its 95% bootstrap interval as a band (as rliable draws them).
+
+    :param intervals: from :func:`sb3_dora.curves.curve_intervals`
+    :param path: the PNG to write
+    :param title: the figure's title
+    :return: the path written
+    """
+    plt = _pyplot()
+    protocols = list(dict.fromkeys(intervals["protocol"]))
+    fig, axes = plt.subplots(1, len(protocols), figsize=(4.6 * len(protocols), 3.6), squeeze=False, sharey=True)
+    for ax, protocol in zip(axes[0], protocols, strict=True):
+        rows = intervals[intervals["protocol"] == protocol]
+        for method, curve in rows.groupby("method", sort=False):
+            curve = curve.sort_values("step")
+            (line,) = ax.plot(curve["step"], curve["iqm"], marker="o", markersize=3, label=method)
+            ax.fill_between(curve["step"], curve["iqm_low"], curve["iqm_high"], color=line.get_color(), alpha=0.2)
+        ax.set(xlabel="gradient steps", title=protocol)
+    axes[0][0].set_ylabel("normalised return (IQM, 95% CI)")
+    axes[0][-1].legend(fontsize="small")
+    if title:
+        fig.suptitle(title)
+    return _save(fig, path)

@@ -90,14 +90,18 @@ CHECKPOINT_EVERY_40 = {"every_steps": 40, "every_minutes": None}
 
 
 @contextmanager
-def acting_at_env_step(monkeypatch: pytest.MonkeyPatch, step: int, act: Callable[[], None]) -> Iterator[list[int]]:
+def acting_at_env_step(
+    monkeypatch: pytest.MonkeyPatch, step: int, act: Callable[[], None], recorder: type | None = None
+) -> Iterator[list[int]]:
     """Within the block, the collection's ``step``-th env step calls ``act`` first (a crash, a signal).
 
+    :param recorder: the recorder class whose steps count, default the per-task design's
     :return: the list of the env steps taken so far, one entry each
     """
     from sb3_dora.data.collect import TransitionRecorder
 
-    original, calls = TransitionRecorder.step, []
+    recorder = recorder or TransitionRecorder
+    original, calls = recorder.step, []
 
     def acting(self, action):
         calls.append(1)
@@ -105,11 +109,11 @@ def acting_at_env_step(monkeypatch: pytest.MonkeyPatch, step: int, act: Callable
             act()
         return original(self, action)
 
-    monkeypatch.setattr(TransitionRecorder, "step", acting)
+    monkeypatch.setattr(recorder, "step", acting)
     try:
         yield calls
     finally:
-        monkeypatch.setattr(TransitionRecorder, "step", original)
+        monkeypatch.setattr(recorder, "step", original)
 
 
 def collect_until_a_step_fails(out: Path, config: Path, step: int, monkeypatch: pytest.MonkeyPatch) -> None:

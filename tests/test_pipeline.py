@@ -304,3 +304,73 @@ def test_no_latency_where_tasks_change_more_often_than_the_history_length() -> N
     assert pipeline.seed_diagnostics(short, trace, None)["latency_ns10"]["changes"] == 5
     assert pipeline.seed_diagnostics(long, trace, None) == {"latency_ns10": None}  # no window lies in one task
     assert pipeline._diagnostic_cell(None) == "-"
+
+
+#: The tiny preset on the shared behaviour design, with learning curves, for cql and oracle.
+CURVES_PRESET = """
+  tiny-curves:
+    env: DoraPendulumGravity-v0
+    seeds: [0, 1]
+    methods: [cql, oracle]
+    collect:
+      design: shared
+      tasks: [0, 9]
+      transitions: 300
+      sac:
+        learning_starts: 100
+        batch_size: 32
+        buffer_size: 1000
+        policy_kwargs:
+          net_arch: [16]
+    dora:
+      n_timesteps: 20
+      batch_size: 32
+      cql_n_actions: 2
+      device: cpu
+      policy_kwargs:
+        net_arch: [16]
+    curve:
+      eval_every_steps: 10
+      protocols: [iid, ns10]
+    evaluate:
+      protocols: [iid, ns10]
+      n_episodes: 1
+      max_episode_steps: 25
+"""
+
+
+def test_a_run_with_curves_on_shared_behaviour_data(tmp_path: Path) -> None:
+    from conftest import TINY_DORA_YAML
+
+    from sb3_dora.curves import read_curve
+
+    config = tmp_path / "dora.yml"
+    config.write_text(TINY_DORA_YAML + CURVES_PRESET)
+    out = tmp_path / "run"
+    pipeline.run(out, preset="tiny-curves", config=config, n_jobs=1, progress_bar=False)
+    metas = [json.loads((out / "data" / t / "meta.json").read_text()) for t in ("task_00", "task_09")]
+    assert [m["collection"]["design"] for m in metas] == ["shared", "shared"]
+    settings = json.loads((out / "run.json").read_text())
+    assert settings["curve"] == {"protocols": ["iid", "ns10"], "n_episodes": 1, "eval_every_steps": 10}
+    results = pd.read_csv(out / "results.csv")
+    for method in ("cql", "oracle"):
+        for seed in (0, 1):
+            curve = read_curve(out / "curves" / method / f"seed_{seed}.csv")
+            assert sorted(set(curve["step"])) == [10, 20]
+            # The curve's last point is the final evaluation (same seeds, same protocols, same episodes).
+            final = results[(results.method == method) & (results.seed == seed)]
+            np.testing.assert_allclose(  # to the last digit or so: results.csv went through a CSV round trip more
+                curve[curve.step == 20].sort_values(["protocol", "task"])["return"].to_numpy(),
+                final.sort_values(["protocol", "task"])["return"].to_numpy(),
+                rtol=1e-14,
+            )
+    report = (out / "report.md").read_text()
+    assert "## Learning curves" in report and "figures/learning_curves.png" in report
+    assert "| iid | oracle |" in report and "| ns10 | oracle |" in report
+    assert (out / "figures" / "learning_curves.png").read_bytes()[:4] == b"\x89PNG"
+    intervals = pd.read_csv(out / "figures" / "learning_curves.csv")
+    assert len(intervals) == 2 * 2 * 2  # methods x protocols x steps
+    # The data design is part of the run's identity (and of the data's: test_shared_behaviour.py).
+    config.write_text(TINY_DORA_YAML + CURVES_PRESET.replace("design: shared", "design: per-task"))
+    with pytest.raises(ValueError, match=r"differ in: collect"):
+        pipeline.run(out, preset="tiny-curves", config=config, n_jobs=1, progress_bar=False)

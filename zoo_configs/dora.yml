@@ -267,6 +267,45 @@ presets:
     evaluate:
       protocols: [iid, ood, ns50]
       n_episodes: 1
+  # The context-value study (zoo_configs/experiments.yml): does a context pay on this family, data and budget?
+  # 10 training tasks x 20,000 SAC transitions (SAC 2 x 64), CQL 2 x 64 with batch 256 for 20,000 steps, each
+  # training evaluating itself every 2,000 steps on iid and ns50; 3 seeds. -shared: the same on the shared
+  # behaviour design (one SAC run over the 10 tasks).
+  context-value: &context_value
+    env: DoraPendulumGravity-v0
+    seeds: [0, 1, 2]
+    methods: [cql, oracle, dora]
+    collect:
+      transitions: 20000
+      sac:
+        learning_starts: 2000
+        batch_size: 128
+        policy_kwargs:
+          net_arch: [64, 64]
+    dora:
+      n_timesteps: 20000
+      encoder_steps: 5000
+      batch_size: 256
+      cql_n_actions: 4
+      policy_kwargs:
+        net_arch: [64, 64]
+    curve:
+      eval_every_steps: 2000
+      protocols: [iid, ns50]
+      n_episodes: 1
+    evaluate:
+      protocols: [iid, ood, ns50]
+      n_episodes: 1
+  context-value-shared:
+    <<: *context_value
+    collect:
+      design: shared
+      transitions: 20000
+      sac:
+        learning_starts: 2000
+        batch_size: 128
+        policy_kwargs:
+          net_arch: [64, 64]
   # The paper's protocol: its budgets (zoo_configs/sac.yml and the entries above) and five seeds.
   paper:
     seeds: [0, 1, 2, 3, 4]

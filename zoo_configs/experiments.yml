@@ -295,3 +295,20 @@ experiments:
     figure:
       kind: bars
     paper: {}
+
+  # Not one of the paper's studies: it asks whether a context can pay at all on a family, data design and budget.
+  # Run it with the presets context-value (the paper's per-task behaviour data) and context-value-shared (one SAC
+  # run over all tasks, so that the task does not identify the behaviour policy); their curve: entries make every
+  # training evaluate itself, and the report has the learning curves and the steps at which each method's
+  # interval first lies above cql's.
+  context-value:
+    title: When does context pay? No context (cql) against the true task parameter (oracle) and DORA
+    source: >-
+      Not in the paper (it reports no context-free row); the question behind it is whether the encoders can be told
+      apart on a family, data design and budget at all
+    claim: >-
+      The paper's premise: a policy that knows the dynamics (the oracle, and an encoder that infers them) adapts
+      where a context-free one cannot.
+    protocols: [iid, ns50]
+    variants: [cql, oracle, dora]
+    paper: {}

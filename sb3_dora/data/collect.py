@@ -1,11 +1,23 @@
-"""Behaviour-data collection: SB3's SAC trained on each training task, every transition it experiences kept.
+"""Behaviour-data collection: SB3's SAC trained on the training tasks, every transition it experiences kept.
 
-The paper's datasets are the replay buffers of one SAC agent per training task (SPEC 3): a mix of policies from
-random (the first ``learning_starts`` steps) to good, and a different behaviour policy in every task. Here a
-wrapper records each transition exactly as the env produced it (terminated and truncated kept apart, the true
-final observation kept), which is what the replay buffer holds, up to ``n_transitions``.
+Two behaviour designs (:data:`BEHAVIOUR_DESIGNS`), stored in each task's ``meta.json`` and part of the data's
+identity:
 
-Tasks run in worker processes with one torch thread each, so the data do not depend on ``n_jobs``. A task is
+- ``per-task`` (default, the paper's): the datasets are the replay buffers of one SAC agent per training task, a
+  mix of policies from random (the first ``learning_starts`` steps) to good, and a different behaviour policy in
+  every task. The task then also identifies the behaviour policy: a context that carries the task carries the
+  policy, and a contextual offline learner can be held near each task's own, maybe weaker, behaviour.
+- ``shared``: one SAC agent over all the training tasks, the task redrawn uniformly at every episode among the
+  tasks whose data is not yet complete (domain randomisation), its experience split by task into the same per-task
+  datasets. Every task's data comes from the same sequence of policies, so the task no longer identifies the
+  behaviour: what a context gains over no context is the dynamics'. A task's last episode is cut when its
+  ``n_transitions`` are in (SAC sees a truncation there), so SAC runs exactly ``n_tasks * n_transitions`` steps.
+
+A wrapper records each transition exactly as the env produced it (terminated and truncated kept apart, the true
+final observation kept), which is what the replay buffer holds, up to ``n_transitions`` per task.
+
+Per-task tasks run in worker processes with one torch thread each, so the data do not depend on ``n_jobs``; the
+shared design is one SAC run, one job. A task is
 written atomically when it is complete; a re-run skips finished tasks and collects the rest. An unfinished task
 writes a checkpoint every N steps or M minutes and on Ctrl-C or SIGTERM (:mod:`sb3_dora.data.sac_checkpoint`),
 and a re-run goes on from it to the data an uninterrupted run gives.
@@ -37,13 +49,17 @@ from sb3_dora.config import default_config_path, load_hyperparams
 from sb3_dora.data.sac_checkpoint import (
     CHECKPOINT_DIR,
     CheckpointBetweenRollouts,
+    check_checkpoints,
     check_task_checkpoints,
+    checkpoint_files,
     load_task_state,
     save_task_state,
     task_checkpoint_files,
     task_checkpoint_path,
 )
 from sb3_dora.data.storage import (
+    ARRAY_KEYS,
+    BEHAVIOUR_DESIGNS,
     META_FILE,
     MODEL_FILE,
     STORAGE_FORMATS,
@@ -71,14 +87,7 @@ class TransitionRecorder(gym.Wrapper):
         obs_space, act_space = env.observation_space, env.action_space
         self.capacity = int(capacity)
         self.size = 0
-        self.arrays = {
-            "observations": np.zeros((capacity, *obs_space.shape), dtype=obs_space.dtype),
-            "actions": np.zeros((capacity, *act_space.shape), dtype=act_space.dtype),
-            "rewards": np.zeros(capacity, dtype=np.float32),
-            "next_observations": np.zeros((capacity, *obs_space.shape), dtype=obs_space.dtype),
-            "terminated": np.zeros(capacity, dtype=bool),
-            "truncated": np.zeros(capacity, dtype=bool),
-        }
+        self.arrays = _empty_arrays(obs_space, act_space, self.capacity)
         self._last_obs: np.ndarray | None = None
 
     def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
@@ -89,13 +98,7 @@ class TransitionRecorder(gym.Wrapper):
     def step(self, action: Any) -> tuple[Any, Any, bool, bool, dict[str, Any]]:
         obs, reward, terminated, truncated, info = self.env.step(action)
         if self.size < self.capacity:
-            i = self.size
-            self.arrays["observations"][i] = self._last_obs
-            self.arrays["actions"][i] = action
-            self.arrays["rewards"][i] = reward
-            self.arrays["next_observations"][i] = obs
-            self.arrays["terminated"][i] = terminated
-            self.arrays["truncated"][i] = truncated
+            _put(self.arrays, self.size, (self._last_obs, action, reward, obs, terminated, truncated))
             self.size += 1
         self._last_obs = obs
         return obs, reward, terminated, truncated, info
@@ -103,6 +106,80 @@ class TransitionRecorder(gym.Wrapper):
     def recorded(self) -> dict[str, np.ndarray]:
         """:return: the recorded transitions (views of the first ``size`` rows)."""
         return {key: array[: self.size] for key, array in self.arrays.items()}
+
+
+def _empty_arrays(obs_space: gym.spaces.Box, act_space: gym.spaces.Box, capacity: int) -> dict[str, np.ndarray]:
+    return {
+        "observations": np.zeros((capacity, *obs_space.shape), dtype=obs_space.dtype),
+        "actions": np.zeros((capacity, *act_space.shape), dtype=act_space.dtype),
+        "rewards": np.zeros(capacity, dtype=np.float32),
+        "next_observations": np.zeros((capacity, *obs_space.shape), dtype=obs_space.dtype),
+        "terminated": np.zeros(capacity, dtype=bool),
+        "truncated": np.zeros(capacity, dtype=bool),
+    }
+
+
+def _put(arrays: dict[str, np.ndarray], i: int, transition: tuple[Any, ...]) -> None:
+    for key, value in zip(ARRAY_KEYS, transition, strict=True):
+        arrays[key][i] = value
+
+
+class SharedBehaviourRecorder(gym.Wrapper):
+    """The shared design's env: every reset draws a task among those whose data is not complete, and every
+    transition is recorded into its task's arrays.
+
+    The draw is uniform over the open tasks, from a generator of the wrapper's own (seeded by ``seed``), so it
+    never shifts the env's or SAC's random streams. When a task's ``capacity`` transitions are in, the episode is
+    cut there: the recorded transition keeps the env's own flags (an unfinished last episode, as a per-task
+    dataset's), and SAC is told ``truncated`` so that it resets into an open task.
+
+    After the last task is complete, a reset (SAC's VecEnv resets after every episode's end) stays in the last
+    task and records nothing.
+
+    :param env: a family's env made with ``split="train"`` (``reset(options={"task": k})`` picks the task)
+    :param tasks: the training tasks that share the run
+    :param capacity: transitions kept per task
+    :param seed: seeds the task draws
+    """
+
+    def __init__(self, env: gym.Env, tasks: Sequence[int], capacity: int, seed: int) -> None:
+        super().__init__(env)
+        self.tasks = [int(k) for k in tasks]
+        self.capacity = int(capacity)
+        self.sizes = dict.fromkeys(self.tasks, 0)
+        self.arrays = {k: _empty_arrays(env.observation_space, env.action_space, self.capacity) for k in self.tasks}
+        self.current: int | None = None
+        self._task_rng = np.random.default_rng([int(seed), 0x5EED])
+        self._last_obs: np.ndarray | None = None
+
+    @property
+    def open_tasks(self) -> list[int]:
+        """:return: the tasks whose data is not complete yet, in the order given."""
+        return [k for k in self.tasks if self.sizes[k] < self.capacity]
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
+        open_tasks = self.open_tasks
+        if open_tasks:
+            self.current = open_tasks[int(self._task_rng.integers(len(open_tasks)))]
+        # else every task is complete (SAC's VecEnv resets after the last step): the last task again, unrecorded
+        obs, info = self.env.reset(seed=seed, options={**(options or {}), "task": self.current})
+        self._last_obs = obs
+        return obs, info
+
+    def step(self, action: Any) -> tuple[Any, Any, bool, bool, dict[str, Any]]:
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        task = self.current
+        if self.sizes[task] < self.capacity:
+            _put(self.arrays[task], self.sizes[task], (self._last_obs, action, reward, obs, terminated, truncated))
+            self.sizes[task] += 1
+        if self.sizes[task] == self.capacity:
+            truncated = True  # this task is complete: the next episode goes to an open one
+        self._last_obs = obs
+        return obs, reward, terminated, truncated, info
+
+    def recorded(self, task: int) -> dict[str, np.ndarray]:
+        """:return: one task's recorded transitions (views of its first rows)."""
+        return {key: array[: self.sizes[task]] for key, array in self.arrays[task].items()}
 
 
 def record_rollouts(
@@ -213,15 +290,132 @@ def collect_task(
     run_seed = task_seed(seed, task)
     settings = task_settings(env_id, task, n_transitions, seed, hyperparams)
     check_task_checkpoints(out, task, settings)
+
+    def make_env() -> gym.Env:
+        return TransitionRecorder(gym.make(env_id, **env_kwargs), n_transitions)
+
+    model = _train_sac(
+        make_env,
+        policy,
+        sac_kwargs,
+        run_seed,
+        n_transitions,
+        task_checkpoint_path(out, task),
+        settings,
+        report,
+        checkpoint,
+        on_checkpoint,
+    )
+    recorder = _recorder(model, TransitionRecorder)  # SAC's env wraps it; a resumed model's is the checkpoint's
+    task_info = recorder.env.get_wrapper_attr("task").to_dict()
+    task_info["parameter"] = nonstationary_envs.parameter_name(env_id)
+    collection = _collection_meta("per-task", hyperparams, seed, run_seed, n_transitions)
+    arrays = recorder.recorded()
+    meta = build_meta(
+        arrays, env_id, env_kwargs, task_info, recorder.observation_space, recorder.action_space, collection
+    )
+    folder = write_task_dataset(out, arrays, meta, storage=storage, extra_files={MODEL_FILE: model.save})
+    for path in task_checkpoint_files(task):  # only once the dataset is in place
+        (Path(out) / path).unlink(missing_ok=True)
+    return folder
+
+
+def collect_shared(
+    env_id: str,
+    tasks: Sequence[int],
+    out: str | os.PathLike,
+    n_transitions: int,
+    seed: int,
+    hyperparams: dict[str, Any],
+    storage: str = "minari",
+    report: Callable[[int], None] | None = None,
+    checkpoint: dict[str, Any] | None = None,
+    on_checkpoint: Callable[[Path], None] | None = None,
+) -> list[Path]:
+    """The shared behaviour design: one SAC run over ``tasks``, the task redrawn at every episode, its transitions
+    written as one dataset per task (``out/task_XX``, each with the run's final SAC model).
+
+    SAC runs ``len(tasks) * n_transitions`` steps (:class:`SharedBehaviourRecorder`). The run checkpoints and
+    resumes as a per-task one does (``out/checkpoints/shared.zip``); tasks already written are kept.
+
+    :param env_id: a registered family id
+    :param tasks: indices of the ``train`` tasks that share the run
+    :param out: the dataset folder
+    :param n_transitions: transitions kept per task
+    :param seed: the collection seed (the run's own seed and the task draws are derived from it)
+    :param hyperparams: the env id's entry of the SAC config
+    :param storage: ``"minari"`` or ``"npz"``
+    :param report: called with the number of new env steps, for progress bars
+    :param checkpoint: ``every_steps`` and ``every_minutes`` (None for none), default 10,000 steps or 10 minutes
+    :param on_checkpoint: called with the checkpoint's path after each checkpoint is written
+    :return: the tasks' folders
+    :raises DatasetError: if the run's checkpoint was written with other settings
+    """
+    _, policy, sac_kwargs = sac_hyperparams(hyperparams)
+    tasks = [int(k) for k in tasks]
+    run_seed = shared_seed(seed)
+    settings = shared_settings(env_id, tasks, n_transitions, seed, hyperparams)
+    ckpt = shared_checkpoint_path(out)
+    check_checkpoints(ckpt, settings)
+
+    def make_env() -> gym.Env:
+        return SharedBehaviourRecorder(gym.make(env_id, split="train"), tasks, n_transitions, run_seed)
+
+    model = _train_sac(
+        make_env,
+        policy,
+        sac_kwargs,
+        run_seed,
+        len(tasks) * n_transitions,
+        ckpt,
+        settings,
+        report,
+        checkpoint,
+        on_checkpoint,
+    )
+    recorder = _recorder(model, SharedBehaviourRecorder)
+    collection = {**_collection_meta("shared", hyperparams, seed, run_seed, n_transitions), "tasks": tasks}
+    train_tasks = nonstationary_envs.task_set(env_id, "train")
+    folders = []
+    for k in tasks:
+        folder = Path(out) / task_dir_name(k)
+        if not (folder / META_FILE).is_file():  # a rerun after an interruption among the writes
+            task_info = {**train_tasks[k].to_dict(), "parameter": nonstationary_envs.parameter_name(env_id)}
+            arrays = recorder.recorded(k)
+            env_kwargs = {"split": "train", "task": k}  # the env whose dynamics made this task's transitions
+            meta = build_meta(
+                arrays, env_id, env_kwargs, task_info, recorder.observation_space, recorder.action_space, collection
+            )
+            folder = write_task_dataset(out, arrays, meta, storage=storage, extra_files={MODEL_FILE: model.save})
+        folders.append(folder)
+    for path in checkpoint_files(ckpt.relative_to(out)):  # only once every dataset is in place
+        (Path(out) / path).unlink(missing_ok=True)
+    return folders
+
+
+def _train_sac(
+    make_env: Callable[[], gym.Env],
+    policy: str,
+    sac_kwargs: dict[str, Any],
+    run_seed: int,
+    n_steps: int,
+    ckpt: Path,
+    settings: dict[str, Any],
+    report: Callable[[int], None] | None,
+    checkpoint: dict[str, Any] | None,
+    on_checkpoint: Callable[[Path], None] | None,
+) -> SAC:
+    """SAC for ``n_steps`` env steps on ``make_env()``, from its checkpoint ``ckpt`` (else the previous one) when
+    there is one, checkpointing every N steps or M minutes and on Ctrl-C or SIGTERM.
+
+    :return: the trained model, its env the recorder (or the checkpoint's copy of it)
+    """
     every = {"every_steps": CHECKPOINT_EVERY_STEPS, "every_minutes": CHECKPOINT_EVERY_MINUTES, **(checkpoint or {})}
-    ckpt = task_checkpoint_path(out, task)
     with torch_threads(1):  # the data do not depend on the backend
         model, notes = load_latest(ckpt, lambda path: load_task_state(path, device=sac_kwargs.get("device", "auto")))
         report_notes(notes)
         if model is None:
-            env = TransitionRecorder(gym.make(env_id, **env_kwargs), n_transitions)
-            model = SAC(policy, env, seed=run_seed, verbose=0, **sac_kwargs)
-        recorder = _recorder(model)  # SAC's env wraps it; a resumed model's is the checkpoint's
+            model = SAC(policy, make_env(), seed=run_seed, verbose=0, **sac_kwargs)
         checkpointer = Checkpointer(
             ckpt,
             save=lambda path: save_task_state(model, path, settings),
@@ -234,30 +428,54 @@ def collect_task(
             callbacks.append(_ReportProgress(report))
         with checkpointer:
             model.learn(
-                total_timesteps=n_transitions - model.num_timesteps,
+                total_timesteps=n_steps - model.num_timesteps,
                 callback=CallbackList(callbacks),
                 reset_num_timesteps=False,  # a fresh model resets its env all the same: it has no last observation
                 progress_bar=False,
             )
-    task_info = recorder.env.get_wrapper_attr("task").to_dict()
-    task_info["parameter"] = nonstationary_envs.parameter_name(env_id)
-    collection = {
+    return model
+
+
+def _collection_meta(design: str, hyperparams: dict[str, Any], seed: int, run_seed: int, n: int) -> dict[str, Any]:
+    """:return: the ``collection`` entry of a task's ``meta.json``."""
+    return {
         "algorithm": "SAC",
         "library": "stable-baselines3",
+        "design": design,
         "hyperparameters": dict(hyperparams),
         "seed": int(seed),
         "task_seed": run_seed,
-        "n_transitions": int(n_transitions),
+        "n_transitions": int(n),
         "versions": _versions(),
     }
-    arrays = recorder.recorded()
-    meta = build_meta(
-        arrays, env_id, env_kwargs, task_info, recorder.observation_space, recorder.action_space, collection
+
+
+def shared_seed(seed: int) -> int:
+    """:return: the seed of the shared design's SAC run (and of its task draws), derived from the collection seed."""
+    return int(np.random.SeedSequence([int(seed), 0x5EED]).generate_state(1)[0] % (2**31))
+
+
+def shared_checkpoint_path(out: str | os.PathLike) -> Path:
+    """:return: where an unfinished shared-design run keeps its checkpoint (and the previous one beside it)."""
+    return Path(out) / CHECKPOINT_DIR / "shared.zip"
+
+
+def shared_settings(
+    env_id: str, tasks: Sequence[int], n_transitions: int, seed: int, hyperparams: dict[str, Any]
+) -> dict[str, Any]:
+    """:return: what identifies a shared-design run, as its checkpoint records it (JSON-compatible)."""
+    return json.loads(
+        json.dumps(
+            {
+                "env": env_id,
+                "design": "shared",
+                "tasks": [int(k) for k in tasks],
+                "transitions": int(n_transitions),
+                "seed": int(seed),
+                "hyperparameters": hyperparams,
+            }
+        )
     )
-    folder = write_task_dataset(out, arrays, meta, storage=storage, extra_files={MODEL_FILE: model.save})
-    for path in task_checkpoint_files(task):  # only once the dataset is in place
-        (Path(out) / path).unlink(missing_ok=True)
-    return folder
 
 
 def task_settings(env_id: str, task: int, n_transitions: int, seed: int, hyperparams: dict[str, Any]) -> dict:
@@ -275,10 +493,10 @@ def task_settings(env_id: str, task: int, n_transitions: int, seed: int, hyperpa
     )
 
 
-def _recorder(model: SAC) -> TransitionRecorder:
-    """:return: the :class:`TransitionRecorder` inside SAC's (vectorised, monitored) env."""
+def _recorder(model: SAC, kind: type[gym.Wrapper]) -> Any:
+    """:return: the recorder (a ``kind``) inside SAC's (vectorised, monitored) env."""
     env = model.get_env().envs[0]
-    while not isinstance(env, TransitionRecorder):
+    while not isinstance(env, kind):
         env = env.env
     return env
 
@@ -308,16 +526,27 @@ def _remove_stale_temporaries(out: Path) -> None:
             pass
 
 
-def _check_finished(folder: Path, env_id: str, n_transitions: int, seed: int, hyperparams: dict[str, Any]) -> None:
+def _identity(env_id: str, design: str, tasks: Sequence[int], n: int, seed: int, hyperparams: dict) -> dict:
+    """:return: what identifies a finished task's data: the shared design's also depends on the tasks it shared."""
+    identity = {"env": env_id, "design": design, "transitions": n, "seed": seed, "hyperparameters": hyperparams}
+    return {**identity, "tasks": [int(k) for k in tasks]} if design == "shared" else identity
+
+
+def _check_finished(
+    folder: Path, env_id: str, design: str, tasks: Sequence[int], n: int, seed: int, hyperparams: dict[str, Any]
+) -> None:
     meta = json.loads((folder / META_FILE).read_text())
-    before = {
-        "env": meta["env_id"],
-        "transitions": meta["collection"]["n_transitions"],
-        "seed": meta["collection"]["seed"],
-        "hyperparameters": meta["collection"]["hyperparameters"],
-    }
-    now = {"env": env_id, "transitions": n_transitions, "seed": seed, "hyperparameters": hyperparams}
-    details = describe_differences(before, now)
+    collection = meta["collection"]
+    before_design = collection.get("design", "per-task")  # data of earlier versions is the paper's design
+    before = _identity(
+        meta["env_id"],
+        before_design,
+        collection.get("tasks", []),
+        collection["n_transitions"],
+        collection["seed"],
+        collection["hyperparameters"],
+    )
+    details = describe_differences(before, _identity(env_id, design, tasks, n, seed, hyperparams))
     if details:
         raise DatasetError(
             f"{folder} was collected with other settings ({details}): use another --out, or delete {folder} "
@@ -328,6 +557,11 @@ def _check_finished(folder: Path, env_id: str, n_transitions: int, seed: int, hy
 def _collect_job(root: Path, kwargs: dict[str, Any], notify: Notify) -> None:
     sent = task_checkpoint_files(kwargs["task"])  # a remote worker's checkpoints come home as they are written
     collect_task(out=root, report=notify.progress, on_checkpoint=lambda _: notify.files(sent), **kwargs)
+
+
+def _collect_shared_job(root: Path, kwargs: dict[str, Any], notify: Notify) -> None:
+    sent = checkpoint_files(shared_checkpoint_path(Path()))
+    collect_shared(out=root, report=notify.progress, on_checkpoint=lambda _: notify.files(sent), **kwargs)
 
 
 def collect(
@@ -343,6 +577,7 @@ def collect(
     progress_bar: bool = True,
     backend: Backend | None = None,
     checkpoint: dict[str, Any] | None = None,
+    design: str = "per-task",
 ) -> list[Path]:
     """Collect one offline dataset per training task (``sb3-dora collect``).
 
@@ -359,6 +594,8 @@ def collect(
     :param backend: where the tasks run (:mod:`sb3_dora.backends`), default ``n_jobs`` local processes
     :param checkpoint: how often an unfinished task writes its checkpoint: ``every_steps`` SAC steps and
         ``every_minutes`` (None for none), default 10,000 steps or 10 minutes; an interrupted task goes on from it
+    :param design: the behaviour design (:data:`BEHAVIOUR_DESIGNS`): ``"per-task"``, one SAC run per task (the
+        paper's), or ``"shared"``, one SAC run over all ``tasks`` (see the module docstring)
     :return: the folders of all requested tasks (collected now or before)
     :raises ValueError: for bad arguments; :class:`DatasetError` when ``out`` holds other data or other settings'
         checkpoints
@@ -368,6 +605,8 @@ def collect(
         raise ValueError(f"Unknown storage {storage!r}: the allowed storages are {', '.join(STORAGE_FORMATS)}.")
     if int(n_jobs) < 1:
         raise ValueError(f"n_jobs must be at least 1, got {n_jobs}.")
+    if design not in BEHAVIOUR_DESIGNS:
+        raise ValueError(f"Unknown behaviour design {design!r}: use one of {', '.join(BEHAVIOUR_DESIGNS)}.")
     hyperparams = {**load_hyperparams(env_id, config or default_config_path("sac")), **(overrides or {})}
     budget, _, _ = sac_hyperparams(hyperparams)
     n_transitions = int(transitions if transitions is not None else budget)
@@ -386,12 +625,15 @@ def collect(
     todo = []
     for k, folder in folders.items():
         if (folder / META_FILE).is_file():
-            _check_finished(folder, env_id, n_transitions, seed, hyperparams)
+            _check_finished(folder, env_id, design, tasks, n_transitions, seed, hyperparams)
         else:
-            check_task_checkpoints(out, k, task_settings(env_id, k, n_transitions, seed, hyperparams))
+            if design == "per-task":
+                check_task_checkpoints(out, k, task_settings(env_id, k, n_transitions, seed, hyperparams))
             todo.append(k)
     if not todo:
         return list(folders.values())
+    if design == "shared":
+        check_checkpoints(shared_checkpoint_path(out), shared_settings(env_id, tasks, n_transitions, seed, hyperparams))
 
     kwargs = dict(
         env_id=env_id,
@@ -401,20 +643,33 @@ def collect(
         storage=storage,
         checkpoint=checkpoint,
     )
-    jobs = [
-        Job(
-            f"collect task {k}",
-            _collect_job,
-            args=({**kwargs, "task": k},),
-            reads=tuple(task_checkpoint_files(k)),
-            # The dataset lands before the checkpoints' removal (removals land last).
-            writes=(*task_checkpoint_files(k), task_dir_name(k)),
-            units=n_transitions,
-        )
-        for k in todo
-    ]
+    if design == "per-task":
+        jobs = [
+            Job(
+                f"collect task {k}",
+                _collect_job,
+                args=({**kwargs, "task": k},),
+                reads=tuple(task_checkpoint_files(k)),
+                # The dataset lands before the checkpoints' removal (removals land last).
+                writes=(*task_checkpoint_files(k), task_dir_name(k)),
+                units=n_transitions,
+            )
+            for k in todo
+        ]
+    else:  # one SAC run writes every task: it runs all its steps even when some tasks were written before
+        shared = checkpoint_files(shared_checkpoint_path(Path()))
+        jobs = [
+            Job(
+                f"collect tasks {','.join(map(str, tasks))} (shared behaviour)",
+                _collect_shared_job,
+                args=({**kwargs, "tasks": tasks},),
+                reads=tuple(shared),
+                writes=(*shared, *(task_dir_name(k) for k in todo)),
+                units=len(tasks) * n_transitions,
+            )
+        ]
     bar = tqdm(
-        total=len(todo) * n_transitions,
+        total=sum(job.units for job in jobs),
         unit="transition",
         desc=f"collect {len(todo)} task(s)",
         disable=not progress_bar,

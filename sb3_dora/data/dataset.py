@@ -74,6 +74,12 @@ class MultiTaskDataset:
                 task.meta["action_space"] != first.meta["action_space"]
             ):
                 raise DatasetError(f"Task {task.task_index} has other spaces than task {first.task_index}.")
+        designs = {t.task_index: (t.meta.get("collection") or {}).get("design", "per-task") for t in tasks}
+        if len(set(designs.values())) > 1:
+            raise DatasetError(
+                f"The datasets mix behaviour designs (task: design {designs}): a task's data means something else "
+                "in each; collect each design into its own folder."
+            )
 
         self.history_len = int(history_len)
         self.observe_task = bool(observe_task)

@@ -58,7 +58,12 @@ def task_checkpoint_path(out: str | os.PathLike, task: int) -> Path:
 
 def task_checkpoint_files(task: int) -> list[str]:
     """:return: a task's checkpoint files relative to the dataset folder, the previous one first."""
-    path = task_checkpoint_path(Path(), task)
+    return checkpoint_files(task_checkpoint_path(Path(), task))
+
+
+def checkpoint_files(path: str | os.PathLike) -> list[str]:
+    """:return: a checkpoint's files (the previous one first, then ``path``), as paths of the same kind."""
+    path = Path(path)
     return [str(previous_path(path)), str(path)]
 
 
@@ -157,15 +162,25 @@ def check_task_checkpoints(out: str | os.PathLike, task: int, settings: dict[str
     :param settings: the settings of this collection
     :raises DatasetError: naming the differences and the checkpoint to delete
     """
-    path = task_checkpoint_path(out, task)
+    check_checkpoints(task_checkpoint_path(out, task), settings, what="task")
+
+
+def check_checkpoints(path: Path, settings: dict[str, Any], what: str = "run") -> None:
+    """Refuse to resume a collection from a checkpoint (``path`` or the previous one) written with other settings.
+
+    :param path: the checkpoint
+    :param settings: the settings of this collection
+    :param what: what the checkpoint is of, in the message (``"task"``, ``"run"``)
+    :raises DatasetError: naming the differences and the checkpoint to delete
+    """
     for candidate in (path, previous_path(path)):
         before = read_task_settings(candidate)
         if before is None or before == settings:
             continue
         raise DatasetError(
-            f"The checkpoint {candidate} of an unfinished task was written with other settings "
+            f"The checkpoint {candidate} of an unfinished {what} was written with other settings "
             f"({describe_differences(before, settings)}): use "
-            f"another --out, or delete {path} and {previous_path(path)} to collect this task from the beginning."
+            f"another --out, or delete {path} and {previous_path(path)} to collect this {what} from the beginning."
         )
 
 

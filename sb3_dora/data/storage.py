@@ -36,6 +36,10 @@ META_FILE = "meta.json"
 NPZ_FILE = "transitions.npz"
 MINARI_DIR = "minari"
 MODEL_FILE = "sac_model.zip"
+#: The behaviour designs of collected data (:mod:`sb3_dora.data.collect`): ``per-task``, one SAC run per task (the
+#: paper's, the default), or ``shared``, one SAC run over all the tasks. A task's ``meta.json`` records it under
+#: ``collection.design`` (data without it is ``per-task``).
+BEHAVIOUR_DESIGNS = ("per-task", "shared")
 #: Per-transition arrays, in the order the checksum reads them.
 ARRAY_KEYS = ("observations", "actions", "rewards", "next_observations", "terminated", "truncated")
 
