@@ -26,6 +26,7 @@ ENV_IDS = [
     "DoraHopperGravity-v0",
     "DoraWalkerGravity-v0",
     "DoraPendulumGravity-v0",
+    "DoraPendulumActuator-v0",
 ]
 BASE_IDS = {
     "DoraCheetahGravity-v0": "HalfCheetah-v5",
@@ -34,6 +35,7 @@ BASE_IDS = {
     "DoraHopperGravity-v0": "Hopper-v5",
     "DoraWalkerGravity-v0": "Walker2d-v5",
     "DoraPendulumGravity-v0": "InvertedDoublePendulum-v5",
+    "DoraPendulumActuator-v0": "InvertedDoublePendulum-v5",
 }
 
 
@@ -186,6 +188,29 @@ def _steps_until_fall(log_scale: float) -> int:
 def test_stronger_gravity_makes_the_pendulum_fall_sooner() -> None:
     weak, default, strong = _steps_until_fall(-1.8), _steps_until_fall(0.0), _steps_until_fall(1.8)
     assert weak > default > strong
+
+
+def _cart_moved(log_scale: float) -> float:
+    """How far a push of +1 moves Pendulum-actuator's cart in one step from the same state."""
+    env = gym.make("DoraPendulumActuator-v0")
+    obs, info = env.reset(seed=0, options={"log_scale": log_scale})
+    assert info["task"]["parameter"] == "actuator_gear:reversed_below_1"
+    return float(env.step(np.ones(1, dtype=np.float32))[0][0] - obs[0])  # obs[0] is the cart's position
+
+
+def test_actuator_gain_scales_and_reverses_below_one() -> None:
+    env = gym.make("DoraPendulumActuator-v0", split="train")
+    default = gym.make("InvertedDoublePendulum-v5").unwrapped.model.actuator_gear[0, 0]
+    for task in task_set("DoraPendulumActuator-v0", "train"):
+        env.reset(seed=0, options={"task": task.index})
+        sign = -1.0 if task.log_scale < 0 else 1.0  # reverse_below=1: the tasks with u < 0 (m < 1)
+        assert env.unwrapped.model.actuator_gear[0, 0] == pytest.approx(sign * default * 1.5**task.log_scale)
+    # The same push moves the cart the other way in a reversed task, and less where the gain is smaller.
+    forward, backward, weaker = _cart_moved(1.0), _cart_moved(-1.0), _cart_moved(0.5)
+    assert forward > weaker > 0 > backward
+    assert make_parameter("actuator_gear", env.unwrapped.model).name == "actuator_gear"
+    with pytest.raises(ValueError, match="reverse_below must be a positive number or None"):
+        make_parameter("actuator_gear", env.unwrapped.model, reverse_below=-1)
 
 
 def test_torso_subtree_mass_follows_the_new_mass() -> None:

@@ -56,6 +56,14 @@ DoraPendulumGravity-v0:
   beta: 1.0
   encoder_steps: 400000
 
+# Not one of the paper's settings: the pendulum whose actuator's gain changes and reverses in the tasks with
+# u < 0 (nonstationary_envs), where a context has to pay. Pendulum-gravity's settings.
+DoraPendulumActuator-v0:
+  <<: *paper
+  dataset: data/DoraPendulumActuator-v0
+  beta: 1.0
+  encoder_steps: 400000
+
 # The method registry of `sb3-dora run --methods ...` (rl-zoo ignores this key: it is not an env id). Each method
 # is DORA's two-stage training with these entries replacing the env's settings above (policy_kwargs merged key
 # by key; `per_env: {ENV_ID: {...}}` replaces some for one env only); the encoder baselines share the contextual

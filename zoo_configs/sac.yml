@@ -36,3 +36,10 @@ DoraPendulumGravity-v0:
   n_timesteps: !!float 4e4
   learning_starts: 5000
   buffer_size: 40000
+
+# Not one of the paper's settings (nonstationary_envs' actuator family): Pendulum-gravity's budget.
+DoraPendulumActuator-v0:
+  <<: *mujoco
+  n_timesteps: !!float 4e4
+  learning_starts: 5000
+  buffer_size: 40000

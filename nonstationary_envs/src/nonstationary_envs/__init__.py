@@ -12,7 +12,12 @@ DoraCheetahTorso-v0         HalfCheetah-v5              torso mass
 DoraHopperGravity-v0        Hopper-v5                   gravity
 DoraWalkerGravity-v0        Walker2d-v5                 gravity
 DoraPendulumGravity-v0      InvertedDoublePendulum-v5   gravity
+DoraPendulumActuator-v0     InvertedDoublePendulum-v5   actuator gain, reversed for u < 0
 ==========================  ==========================  ===========================
+
+``DoraPendulumActuator-v0`` is not one of the paper's settings: its actuator's direction is reversed in the tasks
+with ``u < 0`` (:class:`~nonstationary_envs.dynamics.ActuatorGear`), so that the right action depends on the task
+and a policy that does not know the task cannot balance in all of them.
 """
 
 from __future__ import annotations
@@ -21,7 +26,14 @@ from typing import Any
 
 import gymnasium as gym
 
-from nonstationary_envs.dynamics import PARAMETER_KINDS, BodyMass, DofDamping, DynamicsParameter, Gravity
+from nonstationary_envs.dynamics import (
+    PARAMETER_KINDS,
+    ActuatorGear,
+    BodyMass,
+    DofDamping,
+    DynamicsParameter,
+    Gravity,
+)
 from nonstationary_envs.tasks import LOG_SCALE_LIMIT, N_TASKS, SPLITS, Task, check_split, make_task, split_tasks
 from nonstationary_envs.wrapper import (
     DEFAULT_CHANGE_EVERY,
@@ -57,8 +69,9 @@ def register_family(
 
     :param env_id: the new Gymnasium id
     :param base_env_id: the MuJoCo env whose dynamics change, e.g. ``"Hopper-v5"``
-    :param parameter: one of ``"gravity"``, ``"dof_damping"``, ``"body_mass"``
-    :param parameter_kwargs: options of the parameter (``{"body": "torso"}`` for ``"body_mass"``)
+    :param parameter: one of ``"gravity"``, ``"dof_damping"``, ``"body_mass"``, ``"actuator_gear"``
+    :param parameter_kwargs: options of the parameter (``{"body": "torso"}`` for ``"body_mass"``,
+        ``{"reverse_below": 1.0}`` for ``"actuator_gear"``)
     :param max_episode_steps: the episode length
     :raises ValueError: for an unknown parameter kind
     """
@@ -97,10 +110,15 @@ def task_set(env_id: str, split: str) -> tuple[Task, ...]:
 
 
 def parameter_name(env_id: str) -> str:
-    """:return: the name of the parameter a family scales (``"gravity"``, ``"dof_damping"``, ``"body_mass:torso"``)."""
+    """:return: the name of the parameter a family scales (``"gravity"``, ``"dof_damping"``, ``"body_mass:torso"``,
+    ``"actuator_gear:reversed_below_1"``)."""
     family = FAMILIES[_family_id(env_id)]
-    body = family["parameter_kwargs"].get("body")
-    return family["parameter"] if body is None else f"{family['parameter']}:{body}"
+    kwargs = family["parameter_kwargs"]
+    if "body" in kwargs:
+        return f"{family['parameter']}:{kwargs['body']}"
+    if kwargs.get("reverse_below") is not None:
+        return f"{family['parameter']}:reversed_below_{float(kwargs['reverse_below']):g}"
+    return family["parameter"]
 
 
 register_family("DoraCheetahGravity-v0", "HalfCheetah-v5", "gravity")
@@ -109,6 +127,7 @@ register_family("DoraCheetahTorso-v0", "HalfCheetah-v5", "body_mass", {"body": "
 register_family("DoraHopperGravity-v0", "Hopper-v5", "gravity")
 register_family("DoraWalkerGravity-v0", "Walker2d-v5", "gravity")
 register_family("DoraPendulumGravity-v0", "InvertedDoublePendulum-v5", "gravity")
+register_family("DoraPendulumActuator-v0", "InvertedDoublePendulum-v5", "actuator_gear", {"reverse_below": 1.0})
 
 __all__ = [
     "DEFAULT_CHANGE_EVERY",
@@ -118,6 +137,7 @@ __all__ = [
     "N_TASKS",
     "PARAMETER_KINDS",
     "SPLITS",
+    "ActuatorGear",
     "BodyMass",
     "DofDamping",
     "DynamicsParameter",

@@ -126,11 +126,51 @@ class BodyMass(DynamicsParameter):
         mujoco.mj_setConst(self.model, self._scratch)
 
 
+class ActuatorGear(DynamicsParameter):
+    """The gain of every actuator, ``model.actuator_gear[:, 0]`` (not in the paper): the same action gives
+    ``m`` times the force.
+
+    With ``reverse_below=r``, tasks whose multiplier is below ``r`` also reverse every actuator's direction (the
+    gear becomes ``-default * m``): there the right action depends on the task, so a policy that does not know the
+    task cannot act well in all of them, and a context has to pay. With the families' multipliers ``1.5^u``,
+    ``reverse_below=1`` reverses the tasks with ``u < 0``.
+
+    :param model: the compiled model
+    :param reverse_below: multipliers below it reverse the actuators, or None (default) for gains only
+    """
+
+    name = "actuator_gear"
+
+    def __init__(self, model: mujoco.MjModel, reverse_below: float | None = None) -> None:
+        if reverse_below is not None and not (isinstance(reverse_below, (int, float)) and reverse_below > 0):
+            raise ValueError(f"reverse_below must be a positive number or None, got {reverse_below!r}.")
+        self.reverse_below = None if reverse_below is None else float(reverse_below)
+        if self.reverse_below is not None:
+            self.name = f"actuator_gear:reversed_below_{self.reverse_below:g}"
+        super().__init__(model)
+
+    def _read(self) -> np.ndarray:
+        return self.model.actuator_gear[:, 0]
+
+    def _write(self, value: np.ndarray) -> None:
+        self.model.actuator_gear[:, 0] = value
+
+    def apply(self, multiplier: float) -> None:
+        """Set the gains to ``default * multiplier``, reversed when ``multiplier < reverse_below``.
+
+        :param multiplier: a finite positive factor
+        """
+        m = check_multiplier(multiplier)
+        sign = -1.0 if self.reverse_below is not None and m < self.reverse_below else 1.0
+        self._write(self.default * (sign * m))
+
+
 #: The parameter kinds a family can scale, by the name used in ``register_family(parameter=...)``.
 PARAMETER_KINDS: dict[str, type[DynamicsParameter]] = {
     "gravity": Gravity,
     "dof_damping": DofDamping,
     "body_mass": BodyMass,
+    "actuator_gear": ActuatorGear,
 }
 
 
