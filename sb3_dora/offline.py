@@ -17,6 +17,7 @@ from contextlib import AbstractContextManager, nullcontext
 from pathlib import Path
 from typing import Any, TypeVar
 
+import numpy as np
 import torch as th
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList, ConvertCallback
@@ -50,6 +51,37 @@ def upload(array: Any, device: th.device, dtype: th.dtype | None = None) -> th.T
 
 #: Training precisions (``precision=...`` of DORA and Prompt-DT).
 PRECISIONS = ("float32", "bfloat16")
+
+
+def check_observations(obs: np.ndarray, episode_start: np.ndarray | None) -> np.ndarray | None:
+    """Refuse what ``predict`` must not take into an episode's history: a non-finite observation (it would stay in
+    the window and make every later action of the episode NaN) and an ``episode_start`` of another batch size.
+
+    :param obs: the batch of observations, ``(n_envs, obs_dim)``
+    :param episode_start: one flag per env, or None
+    :return: ``episode_start`` as a ``(n_envs,)`` bool array, or None
+    :raises ValueError: naming the envs and entries that are not finite, or the sizes that differ; nothing of the
+        call has entered the state, so a caller that catches it can go on with the state it passed
+    """
+    finite = np.isfinite(obs)
+    if not finite.all():
+        envs, entries = np.nonzero(~finite)
+        where = ", ".join(f"env {e} entry {k} = {obs[e, k]}" for e, k in zip(envs[:8], entries[:8], strict=True))
+        more = f" and {len(envs) - 8} more" if len(envs) > 8 else ""
+        raise ValueError(
+            f"The observation is not finite ({where}{more}): predict refuses it before it enters the history, so "
+            "the state you passed is still clean: go on with it and a finite observation (SB3's VecCheckNan "
+            "finds the env step that made this one)."
+        )
+    if episode_start is None:
+        return None
+    starts = np.asarray(episode_start, dtype=bool).reshape(-1)
+    if starts.size != len(obs):
+        raise ValueError(
+            f"episode_start has {starts.size} flag(s) for {len(obs)} observation(s): pass one per env, e.g. "
+            f"episode_start=np.ones({len(obs)}, dtype=bool) at the start."
+        )
+    return starts
 
 
 def native_bfloat16(device: th.device) -> bool:

@@ -200,6 +200,26 @@ def test_wrong_observation_shape_in_predict(trained_dora: DORA) -> None:
         trained_dora.predict(np.zeros((3, 9)), state)
 
 
+def test_a_non_finite_observation_is_refused_before_it_enters_the_window(trained_dora: DORA) -> None:
+    rng = np.random.default_rng(0)
+    steps = rng.normal(size=(4, 2, 9)).astype(np.float32)
+    clean_actions, state = [], None
+    for i, obs in enumerate(steps):  # the episode without the bad observation
+        action, state = trained_dora.predict(obs, state, episode_start=np.full(2, i == 0))
+        clean_actions.append(action)
+    state = None
+    for i, obs in enumerate(steps):
+        if i == 2:  # a NaN and an inf arrive at step 2: refused, and the caller goes on with the state it had
+            bad = obs.copy()
+            bad[1, 3], bad[0, 0] = np.nan, np.inf
+            with pytest.raises(ValueError, match=r"not finite \(env 0 entry 0 = inf, env 1 entry 3 = nan\)"):
+                trained_dora.predict(bad, state)
+        action, state = trained_dora.predict(obs, state, episode_start=np.full(2, i == 0))
+        np.testing.assert_array_equal(action, clean_actions[i])  # later actions are the clean episode's, not NaN
+    with pytest.raises(ValueError, match=r"episode_start has 1 flag\(s\) for 4 observation\(s\)"):
+        trained_dora.predict(np.zeros((4, 9)), episode_start=[True])
+
+
 def test_encoder_class_must_be_a_context_encoder(random_collected: Path) -> None:
     with pytest.raises(TypeError, match=r"must be a subclass of sb3_dora\.encoders\.ContextEncoder"):
         DORA(dataset=random_collected, policy_kwargs=dict(context_encoder_class=th.nn.GRU))

@@ -370,6 +370,13 @@ def test_a_run_with_curves_on_shared_behaviour_data(tmp_path: Path) -> None:
     assert (out / "figures" / "learning_curves.png").read_bytes()[:4] == b"\x89PNG"
     intervals = pd.read_csv(out / "figures" / "learning_curves.csv")
     assert len(intervals) == 2 * 2 * 2  # methods x protocols x steps
+    # A second run reuses the trainings and their curves: nothing is trained or evaluated again.
+    stamps = {path: path.stat().st_mtime_ns for path in out.glob("curves/*/*.csv")}
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(DORA, "learn", lambda *a, **k: pytest.fail("a finished training ran again"))
+        patch.setattr("sb3_dora.evaluation.run_protocol", lambda *a, **k: pytest.fail("an evaluation ran again"))
+        pipeline.run(out, preset="tiny-curves", config=config, n_jobs=1, progress_bar=False)
+    assert len(stamps) == 4 and {path: path.stat().st_mtime_ns for path in stamps} == stamps
     # The data design is part of the run's identity (and of the data's: test_shared_behaviour.py).
     config.write_text(TINY_DORA_YAML + CURVES_PRESET.replace("design: shared", "design: per-task"))
     with pytest.raises(ValueError, match=r"differ in: collect"):

@@ -116,6 +116,18 @@ def test_a_bad_state_is_named() -> None:
         model.predict(np.zeros((1, 2), dtype=np.float32), state=model.policy.initial_state(3))
 
 
+def test_a_non_finite_observation_is_refused_before_it_enters_the_history() -> None:
+    model = PromptDT(dataset=two_tasks(), **SMALL)
+    first, second = np.zeros((1, 2), dtype=np.float32), np.ones((1, 2), dtype=np.float32)
+    _, state = model.predict(first, episode_start=[True])
+    expected, _ = model.predict(second, state)
+    _, state = model.predict(first, episode_start=[True])
+    with pytest.raises(ValueError, match=r"not finite \(env 0 entry 1 = nan\)"):
+        model.predict(np.array([[0.0, np.nan]], dtype=np.float32), state)
+    again, _ = model.predict(second, state)  # the caller goes on with the state it had
+    np.testing.assert_array_equal(again, expected)
+
+
 def test_a_saved_prompt_dt_trains_on_exactly_as_the_uninterrupted_one(tmp_path: Path) -> None:
     data = two_tasks()
     kwargs = {**SMALL, "policy_kwargs": {**SMALL["policy_kwargs"], "dropout": 0.1}}  # the torch RNG in play

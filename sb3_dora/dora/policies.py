@@ -26,6 +26,7 @@ from sb3_dora.amp import autocast_off, compute_dtype
 from sb3_dora.bits import relu_, relu_backward_
 from sb3_dora.encoders.base import ContextEncoder, resolve_encoder_class
 from sb3_dora.encoders.dora import DoraEncoder
+from sb3_dora.offline import check_observations
 
 #: Bounds of the actor's log standard deviation (as SB3's SAC; OfflineRL-Kit's CQL, which the DORA authors ran,
 #: uses -5 as the lower bound: ``policy_kwargs=dict(log_std_min=-5)``).
@@ -372,12 +373,14 @@ class DoraPolicy(BasePolicy):
         :param episode_start: ``(n_envs,)`` true where an episode starts (its window is cleared)
         :param deterministic: ``tanh`` of the mean if true, else a sample
         :return: the actions (in the action space's bounds) and the next state
-        :raises ValueError: for an observation of the wrong shape or a state from elsewhere
+        :raises ValueError: for an observation of the wrong shape or not finite, ``episode_start`` of another batch
+            size, or a state from elsewhere; the state passed in is left as it was
         """
         self.set_training_mode(False)
         observation = np.asarray(observation)
         vectorized = is_vectorized_observation(observation, self.observation_space)  # raises on a wrong shape
         obs = observation.reshape(-1, self.obs_dim).astype(np.float32)
+        episode_start = check_observations(obs, episode_start)  # before anything enters the window
         windows = self.update_windows(obs, state, episode_start)
         with th.no_grad():
             scaled = self._predict_with_windows(

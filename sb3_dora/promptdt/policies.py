@@ -28,6 +28,7 @@ from stable_baselines3.common.preprocessing import get_action_dim
 from stable_baselines3.common.utils import is_vectorized_observation
 from torch import nn
 
+from sb3_dora.offline import check_observations
 from sb3_dora.promptdt.dropout import CpuDropout
 from sb3_dora.promptdt.layers import CpuTransformerEncoderLayer
 
@@ -234,12 +235,14 @@ class PromptDTPolicy(BasePolicy):
         :param episode_start: ``(n_envs,)`` true where an episode starts (its history is cleared)
         :param deterministic: unused: the transformer's action is deterministic
         :return: the actions (in the action space's bounds) and the next state
-        :raises ValueError: for an observation of the wrong shape or a state from elsewhere
+        :raises ValueError: for an observation of the wrong shape or not finite, ``episode_start`` of another batch
+            size, or a state from elsewhere; the state passed in is left as it was
         """
         self.set_training_mode(False)
         observation = np.asarray(observation)
         vectorized = is_vectorized_observation(observation, self.observation_space)
         obs = observation.reshape(-1, self.obs_dim).astype(np.float32)
+        episode_start = check_observations(obs, episode_start)  # before anything enters the history
         n = len(obs)
         if state is None:
             state = self.initial_state(n)
@@ -250,7 +253,7 @@ class PromptDTPolicy(BasePolicy):
                 "state=None to start anew."
             )
         if episode_start is not None:
-            held[np.asarray(episode_start, dtype=bool).reshape(n)] = 0
+            held[episode_start] = 0
         going = held > 0
         next_rtg = np.full(n, float(self.target_return), dtype=np.float32)
         next_t = np.zeros(n, dtype=np.int64)

@@ -1,0 +1,133 @@
+"""The context-value study's summary over run folders: per family and data design, whether and from which
+budget the oracle (and DORA) beats cql, and how the behaviour data differ between tasks.
+
+Each folder is a run of ``sb3-dora experiment context-value`` (preset ``context-value`` or
+``context-value-shared``, any ``--env``). The page it writes holds, per run:
+
+- the crossing points of the learning curves against ``cql`` (the first evaluated step at which a method's 95%
+  IQM interval lies wholly above ``cql``'s, and whether it still does at the last step), with the IQMs there;
+- the final evaluation's IQM per method on every protocol of the run;
+- the behaviour data: per task, the best and the median finished-episode return, and their spread over the tasks
+  (the confound's size: under the per-task design each task's data has its own quality);
+- the wall time the run took, read from the ``/usr/bin/time -v`` log beside it when there is one.
+
+    python benchmarks/context_value.py runs/cv-pendulum runs/cv-pendulum-shared --out PAGE.md [--logs a.log,b.log]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from sb3_dora import pipeline
+from sb3_dora.curves import crossing_points, curve_intervals
+from sb3_dora.evaluation import interquartile_means
+
+
+def _data_table(run: Path) -> tuple[pd.DataFrame, str]:
+    rows = []
+    design = "per-task"
+    for meta_file in sorted((run / "data").glob("task_*/meta.json")):
+        meta = json.loads(meta_file.read_text())
+        design = meta["collection"].get("design", "per-task")
+        returns = np.asarray(meta["episode_returns"], dtype=float)
+        rows.append(
+            {
+                "task": meta["task"]["index"],
+                "u": meta["task"]["log_scale"],
+                "episodes": len(returns),
+                "best": float(returns.max()) if len(returns) else float("nan"),
+                "median": float(np.median(returns)) if len(returns) else float("nan"),
+            }
+        )
+    return pd.DataFrame(rows), design
+
+
+def _wall_time(log: Path | None) -> str:
+    if log is None or not log.is_file():
+        return "-"
+    match = re.search(r"Elapsed \(wall clock\) time \(h:mm:ss or m:ss\): (\S+)", log.read_text())
+    return match.group(1) if match else "unfinished"
+
+
+def run_section(run: Path, log: Path | None) -> list[str]:
+    """:return: the markdown lines of one run folder."""
+    settings = pipeline.read_settings(run)
+    data, design = _data_table(run)
+    methods = list(settings["methods"])
+    curves = pipeline.read_curves(run, settings["seeds"], methods)
+    lines = [
+        f"## {settings['env_id']}, {design} behaviour data (`{run.name}`, preset `{settings['preset']}`)",
+        "",
+        f"Seeds {', '.join(map(str, settings['seeds']))}; {settings['n_timesteps']} gradient steps; wall time of "
+        f"the whole run (collection included): {_wall_time(log)}.",
+        "",
+    ]
+    if curves is not None:
+        intervals = curve_intervals(curves)
+        seeds = intervals.groupby("method")["n_seeds"].min()
+        lines += [
+            "Learning curves (IQM over seeds x tasks, 95% interval): the first step at which a method's interval "
+            "lies above cql's.",
+            "",
+            "| protocol | method | seeds | first above cql | above at end | IQM at end | cql at end |",
+            "|---|---|---|---|---|---|---|",
+        ]
+        if "cql" in set(intervals["method"]):
+            for row in crossing_points(intervals).itertuples():
+                first = "never" if np.isnan(row.first_above) else str(int(row.first_above))
+                lines.append(
+                    f"| {row.protocol} | {row.method} | {int(seeds.get(row.method, 0))} | {first} | "
+                    f"{'yes' if row.above_at_end else 'no'} | {row.iqm:.1f} | {row.reference_iqm:.1f} |"
+                )
+        lines.append("")
+    results_file = run / "results.csv"
+    if results_file.is_file():
+        iqm = interquartile_means(pd.read_csv(results_file))
+        lines += ["Final evaluation, IQM [95% CI]:", "", "| method | " + " | ".join(iqm["protocol"].unique()) + " |"]
+        lines.append("|---|" + "---|" * iqm["protocol"].nunique())
+        for method, rows in iqm.groupby("method", sort=False):
+            cells = [f"{r.iqm:.1f} [{r.iqm_low:.1f}, {r.iqm_high:.1f}]" for r in rows.itertuples()]
+            lines.append(f"| {method} | " + " | ".join(cells) + " |")
+        lines.append("")
+    if not data.empty:
+        lines += [
+            f"Behaviour data: best finished-episode return per task from {data['best'].min():.0f} to "
+            f"{data['best'].max():.0f} (median over tasks {data['best'].median():.0f}); median episode return per "
+            f"task from {data['median'].min():.0f} to {data['median'].max():.0f}.",
+            "",
+            "| task | u | episodes | best return | median return |",
+            "|---|---|---|---|---|",
+            *(f"| {r.task} | {r.u:+.2f} | {r.episodes} | {r.best:.0f} | {r.median:.0f} |" for r in data.itertuples()),
+            "",
+        ]
+    return lines
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("runs", nargs="+", type=Path, help="run folders of `sb3-dora experiment context-value`")
+    parser.add_argument("--out", type=Path, required=True, help="the markdown page to write")
+    parser.add_argument("--logs", default="", help="comma-separated /usr/bin/time -v logs, one per run, in order")
+    args = parser.parse_args(argv)
+    logs = [Path(p) for p in args.logs.split(",") if p] or [None] * len(args.runs)
+    if len(logs) != len(args.runs):
+        parser.error(f"--logs names {len(logs)} files for {len(args.runs)} runs: give one per run.")
+    command = " ".join(["python benchmarks/context_value.py", *sys.argv[1:]]) if argv is None else " ".join(argv)
+    lines = ["# The context-value study", "", f"Made by `{command}`.", ""]
+    for run, log in zip(args.runs, logs, strict=True):
+        lines += run_section(run, log)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text("\n".join(lines))
+    print(args.out)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
