@@ -19,6 +19,30 @@ DEVICE_HELP = (
 )
 
 
+def _version() -> str:
+    """:return: the installed sb3-dora's version and its main dependencies' (read without importing them)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    parts = []
+    for name in ("sb3-dora", "nonstationary-envs", "stable-baselines3", "torch", "gymnasium"):
+        try:
+            parts.append(f"{name} {version(name)}")
+        except PackageNotFoundError:
+            parts.append(f"{name} (not installed)")
+    return parts[0].split(" ", 1)[1] + " (" + ", ".join(parts[1:]) + ")"
+
+
+class _PrintVersion(argparse.Action):
+    """``--version``, printed on one line (argparse's own version action wraps it at the terminal's width)."""
+
+    def __init__(self, option_strings: list[str], dest: str, **kwargs: object) -> None:
+        super().__init__(option_strings, dest, nargs=0, default=argparse.SUPPRESS, help=kwargs.get("help"))
+
+    def __call__(self, parser: argparse.ArgumentParser, *args: object) -> None:
+        print(f"{parser.prog} {_version()}")
+        parser.exit()
+
+
 def _int_list(text: str) -> list[int]:
     try:
         return [int(part) for part in text.split(",") if part.strip()]
@@ -202,6 +226,7 @@ def _add_backend_arguments(parser: argparse.ArgumentParser) -> None:
 def build_parser() -> argparse.ArgumentParser:
     """:return: the parser of the ``sb3-dora`` command."""
     parser = argparse.ArgumentParser(prog="sb3-dora", description="DORA offline meta-RL for non-stationary dynamics.")
+    parser.add_argument("--version", action=_PrintVersion, help="print the version and those of the main dependencies")
     commands = parser.add_subparsers(dest="command", required=True)
 
     collect = commands.add_parser("collect", help="collect one offline dataset per training task with SAC")

@@ -269,7 +269,7 @@ def interquartile_means(results: pd.DataFrame, reps: int = 2000, seed: int = 0) 
 
     :param results: rows from :func:`evaluate`
     :param reps: bootstrap replications
-    :param seed: seed of the bootstrap
+    :param seed: seed of the bootstrap (numpy's global generator is left as the caller had it)
     :return: one row per env, method and protocol: ``iqm``, ``iqm_low``, ``iqm_high``
     :raises ImportError: without rliable (``pip install "sb3-dora[eval]"``)
     """
@@ -279,11 +279,19 @@ def interquartile_means(results: pd.DataFrame, reps: int = 2000, seed: int = 0) 
     except ImportError as error:  # an optional dependency: the extra pins the versions rliable works with
         raise ImportError('The interquartile mean needs rliable: pip install "sb3-dora[eval]"') from error
     rows = []
+    caller_state = np.random.get_state()
     for (env_id, method, protocol), group in results.groupby(["env_id", "method", "protocol"], sort=False):
         matrix = group.pivot_table(index="seed", columns="task", values="normalized_return", aggfunc="mean")
         scores = {method: matrix.to_numpy(dtype=np.float64)}
-        np.random.seed(seed)  # rliable's bootstrap draws from numpy's global generator
-        point, interval = rly.get_interval_estimates(scores, lambda x: np.array([metrics.aggregate_iqm(x)]), reps=reps)
+        # rliable's bootstrap draws from numpy's global generator (its random_state= still draws from it too): it
+        # is seeded here and given back to the caller as it was below.
+        np.random.seed(seed)
+        try:
+            point, interval = rly.get_interval_estimates(
+                scores, lambda x: np.array([metrics.aggregate_iqm(x)]), reps=reps
+            )
+        finally:
+            np.random.set_state(caller_state)
         rows.append(
             {
                 "env_id": env_id,

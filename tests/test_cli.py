@@ -45,3 +45,14 @@ def test_collect_rejects_bad_task_lists(capsys: pytest.CaptureFixture[str]) -> N
     with pytest.raises(SystemExit):
         main(["collect", "--env", "DoraPendulumGravity-v0", "--out", "x", "--tasks", "a,b"])
     assert "expected comma-separated integers such as 0,1,2" in capsys.readouterr().err
+
+
+def test_version_names_the_package_and_its_main_dependencies(capsys: pytest.CaptureFixture[str]) -> None:
+    from importlib.metadata import version
+
+    with pytest.raises(SystemExit) as done:
+        main(["--version"])
+    assert done.value.code == 0
+    printed = capsys.readouterr().out
+    assert printed.startswith(f"sb3-dora {version('sb3-dora')} (")
+    assert f"torch {version('torch')}" in printed and f"stable-baselines3 {version('stable-baselines3')}" in printed

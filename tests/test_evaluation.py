@@ -102,6 +102,17 @@ def test_interquartile_mean_and_its_interval() -> None:
     assert "(IQM 50.0 [50.0, 50.0])" in table
 
 
+def test_the_bootstrap_leaves_the_callers_generator_alone() -> None:
+    results = _results({0: [0, 10, 20, 30], 1: [5, 15, 25, 35]})
+    np.random.seed(7)
+    expected = np.random.random_sample(3)
+    np.random.seed(7)
+    first = interquartile_means(results, reps=100, seed=3)
+    np.testing.assert_array_equal(np.random.random_sample(3), expected)  # as if it had not been called
+    again = interquartile_means(results, reps=100, seed=3)  # and the same seed gives the same interval
+    pd.testing.assert_frame_equal(first, again)
+
+
 def test_the_context_protocols_hold_the_context_episodes_z(trained_dora, random_collected) -> None:
     from sb3_dora import DORA
     from sb3_dora.evaluation import CONTEXT_SEED_OFFSET, Protocol
