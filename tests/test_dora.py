@@ -220,6 +220,22 @@ def test_a_non_finite_observation_is_refused_before_it_enters_the_window(trained
         trained_dora.predict(np.zeros((4, 9)), episode_start=[True])
 
 
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"latent_dim": -1}, r"DORA\(latent_dim=-1\): latent_dim must be an integer >= 0"),
+        ({"history_len": 2.5}, r"history_len must be an integer >= 1"),
+        ({"batch_size": True}, r"batch_size must be an integer >= 1"),
+        ({"gamma": 1.5}, r"gamma must be a number >= 0 and <= 1"),
+        ({"critic_lr": 0.0}, r"critic_lr must be a number > 0"),
+        ({"beta": float("nan")}, r"beta must be a number >= 0"),
+    ],
+)
+def test_a_hyperparameter_out_of_its_range_is_named(random_collected: Path, kwargs: dict, message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        DORA(dataset=random_collected, **{**TINY_DORA, **kwargs})
+
+
 def test_encoder_class_must_be_a_context_encoder(random_collected: Path) -> None:
     with pytest.raises(TypeError, match=r"must be a subclass of sb3_dora\.encoders\.ContextEncoder"):
         DORA(dataset=random_collected, policy_kwargs=dict(context_encoder_class=th.nn.GRU))

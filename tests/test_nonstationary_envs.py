@@ -254,6 +254,7 @@ def test_register_a_new_family_in_a_few_lines() -> None:
         ({"change_every": 0}, "change_every must be a positive integer"),
         ({"change_every": -5}, "change_every must be a positive integer"),
         ({"task": 1, "change_every": 10}, "pass one of the two"),
+        ({"observe_task": "yes"}, "observe_task must be True or False, got 'yes'"),
     ],
 )
 def test_bad_env_kwargs(kwargs: dict, message: str) -> None:

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import inspect
 import io
+import math
 import os
 from collections.abc import Callable, Iterable
 from contextlib import nullcontext
@@ -169,6 +170,26 @@ class DORA(OfflineAlgorithm):
             device=device,
             seed=seed,
             supported_action_spaces=(spaces.Box,),
+        )
+        _check_hyperparameters(
+            history_len=history_len,
+            latent_dim=latent_dim,
+            encoder_batch_size=encoder_batch_size,
+            encoder_steps=encoder_steps,
+            batch_size=batch_size,
+            cql_n_actions=cql_n_actions,
+            beta=beta,
+            distortion_alpha=distortion_alpha,
+            ema_lambda=ema_lambda,
+            latent_std=latent_std,
+            encoder_lr=encoder_lr,
+            actor_lr=actor_lr,
+            critic_lr=critic_lr,
+            ent_coef_lr=ent_coef_lr,
+            gamma=gamma,
+            tau=tau,
+            cql_weight=cql_weight,
+            cql_temperature=cql_temperature,
         )
         self.history_len = int(history_len)
         self.latent_dim = int(latent_dim)
@@ -570,3 +591,43 @@ class DORA(OfflineAlgorithm):
         :return: the actions and the next state
         """
         return self.policy.predict(observation, state, episode_start, deterministic)
+
+
+#: What DORA's numeric hyperparameters may be: (smallest, whether the smallest is allowed, largest, integer).
+_HYPERPARAMETER_RANGES: dict[str, tuple[float, bool, float, bool]] = {
+    "history_len": (1, True, math.inf, True),
+    "latent_dim": (0, True, math.inf, True),
+    "encoder_batch_size": (1, True, math.inf, True),
+    "encoder_steps": (0, True, math.inf, True),
+    "batch_size": (1, True, math.inf, True),
+    "cql_n_actions": (1, True, math.inf, True),
+    "beta": (0, True, math.inf, False),
+    "distortion_alpha": (0, False, math.inf, False),
+    "ema_lambda": (0, False, 1, False),
+    "latent_std": (0, False, math.inf, False),
+    "encoder_lr": (0, False, math.inf, False),
+    "actor_lr": (0, False, math.inf, False),
+    "critic_lr": (0, False, math.inf, False),
+    "ent_coef_lr": (0, False, math.inf, False),
+    "gamma": (0, True, 1, False),
+    "tau": (0, False, 1, False),
+    "cql_weight": (0, True, math.inf, False),
+    "cql_temperature": (0, False, math.inf, False),
+}
+
+
+def _check_hyperparameters(**values: Any) -> None:
+    """Refuse a hyperparameter outside its range before anything is built (a negative ``latent_dim`` would
+    otherwise reach torch as "negative dimension").
+
+    :raises ValueError: naming the argument, its value and the range it must lie in
+    """
+    for name, value in values.items():
+        low, closed, high, integer = _HYPERPARAMETER_RANGES[name]
+        kind = "an integer" if integer else "a number"
+        ok = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
+        ok = ok and math.isfinite(float(value)) and (float(value).is_integer() or not integer)
+        ok = ok and (value >= low if closed else value > low) and value <= high
+        if not ok:
+            bounds = f"{'>=' if closed else '>'} {low:g}" + ("" if high == math.inf else f" and <= {high:g}")
+            raise ValueError(f"DORA({name}={value!r}): {name} must be {kind} {bounds}.")

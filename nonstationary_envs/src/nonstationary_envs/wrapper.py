@@ -200,6 +200,8 @@ def make_nonstationary_env(
     :param base_kwargs: other keyword arguments of the base env (``ctrl_cost_weight=...``)
     :return: the wrapped env
     """
+    if not isinstance(observe_task, (bool, np.bool_)):
+        raise ValueError(f"observe_task must be True or False, got {observe_task!r}.")
     base = gym.make(base_env_id, render_mode=render_mode, **base_kwargs).unwrapped
     env = NonStationaryDynamics(base, parameter, parameter_kwargs, split=split, task=task, change_every=change_every)
     return ObserveTask(env) if observe_task else env
