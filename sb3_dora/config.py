@@ -27,6 +27,40 @@ def default_config_path(name: str) -> Path:
         return Path(__file__).resolve().parents[1] / "zoo_configs" / f"{name}.yml"
 
 
+def read_yaml_mapping(path: str | os.PathLike, what: str = "config") -> dict[str, Any]:
+    """Read a YAML file that must hold a mapping (an empty file is an empty one).
+
+    :param path: the file
+    :param what: what the file is, for the messages (``"config"``, ``"experiments file"``)
+    :return: its content
+    :raises ValueError: naming the file when it is missing, is not valid YAML (with the line and the problem), or
+        holds something else than a mapping
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"The {what} {path} does not exist: check the path (--config / --experiments).")
+    try:
+        with open(path) as f:
+            content = yaml.safe_load(f)
+    except yaml.YAMLError as error:
+        mark = getattr(error, "problem_mark", None)
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+        problem = getattr(error, "problem", None) or str(error).splitlines()[0]
+        raise ValueError(
+            f"The {what} {path} is not valid YAML{where}: {problem}. Fix the file and run again."
+        ) from None
+    except UnicodeDecodeError:
+        raise ValueError(f"The {what} {path} is not a text file: pass a YAML file.") from None
+    if content is None:
+        return {}
+    if not isinstance(content, dict):
+        raise ValueError(
+            f"The {what} {path} holds a {type(content).__name__}, not a mapping: its top level must be keys "
+            "such as env ids, presets:, methods:, experiments:."
+        )
+    return content
+
+
 def load_hyperparams(env_id: str, config: str | os.PathLike) -> dict[str, Any]:
     """Read one env id's entry of an rl-zoo-style YAML file.
 
@@ -36,14 +70,11 @@ def load_hyperparams(env_id: str, config: str | os.PathLike) -> dict[str, Any]:
     :raises ValueError: if the file is missing, is not a mapping of env ids, or lacks ``env_id``
     """
     path = Path(config)
-    if not path.is_file():
-        raise ValueError(f"Config file {path} does not exist.")
-    with open(path) as f:
-        content = yaml.safe_load(f)
-    if not isinstance(content, dict):
-        raise ValueError(f"{path} is not an rl-zoo config: expected a mapping of env ids to hyperparameters.")
+    content = read_yaml_mapping(path)
     key = env_id.split(":", 1)[-1]
     if key not in content:
         known = ", ".join(k for k in content if not str(k).startswith("."))
         raise ValueError(f"{path} has no entry for {key!r}; it configures: {known}.")
+    if not isinstance(content[key], dict):
+        raise ValueError(f"{path}: the entry of {key!r} must be a mapping of hyperparameters, got {content[key]!r}.")
     return dict(content[key])

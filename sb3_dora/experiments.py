@@ -27,11 +27,10 @@ from pathlib import Path
 from typing import Any
 
 import pandas as pd
-import yaml
 
 from sb3_dora import pipeline
 from sb3_dora.backends import DEFAULT_THREADS, make_backend
-from sb3_dora.config import default_config_path
+from sb3_dora.config import default_config_path, read_yaml_mapping
 
 #: Keys of an experiment in ``experiments.yml``.
 EXPERIMENT_KEYS = {"title", "source", "claim", "protocols", "variants", "requires", "figure", "paper"}
@@ -45,10 +44,10 @@ FIGURE_KINDS = ("curve", "bars", "latent")
 
 def _read(path: str | os.PathLike | None) -> tuple[Path, dict[str, Any]]:
     path = Path(path) if path is not None else default_config_path("experiments")
-    if not path.is_file():
-        raise ValueError(f"Experiments file {path} does not exist.")
-    with open(path) as f:
-        content = yaml.safe_load(f) or {}
+    content = read_yaml_mapping(path, "experiments file")
+    for key in ("experiments", "variants"):
+        if not isinstance(content.get(key) or {}, dict):
+            raise ValueError(f"{path}: {key}: must be a mapping of names to entries.")
     return path, content
 
 

@@ -48,7 +48,7 @@ from tqdm.auto import tqdm
 from sb3_dora.atomic import written_atomically
 from sb3_dora.backends import DEFAULT_THREADS, Backend, Job, Notify, SerialBackend, make_backend
 from sb3_dora.checkpoint import CHECKPOINT_EVERY_MINUTES, CHECKPOINT_EVERY_STEPS
-from sb3_dora.config import default_config_path, load_hyperparams
+from sb3_dora.config import default_config_path, load_hyperparams, read_yaml_mapping
 from sb3_dora.data.storage import BEHAVIOUR_DESIGNS
 
 RUN_FILE = "run.json"
@@ -78,9 +78,7 @@ def load_presets(config: str | os.PathLike | None = None) -> dict[str, dict[str,
     :return: preset name -> its settings
     """
     path = Path(config) if config is not None else default_config_path("dora")
-    with open(path) as f:
-        content = yaml.safe_load(f) or {}
-    return dict(content.get("presets") or {})
+    return _section(path, "presets", {})
 
 
 def load_methods(config: str | os.PathLike | None = None) -> dict[str, dict[str, Any]]:
@@ -90,9 +88,20 @@ def load_methods(config: str | os.PathLike | None = None) -> dict[str, dict[str,
     :return: method name -> the DORA constructor entries that define it
     """
     path = Path(config) if config is not None else default_config_path("dora")
-    with open(path) as f:
-        content = yaml.safe_load(f) or {}
-    return {name: dict(entries or {}) for name, entries in (content.get("methods") or {"dora": {}}).items()}
+    methods = _section(path, "methods", {"dora": {}})
+    for name, entries in methods.items():
+        if entries is not None and not isinstance(entries, dict):
+            raise ValueError(f"{path}: method {name!r} must be a mapping of DORA's arguments, got {entries!r}.")
+    return {name: dict(entries or {}) for name, entries in methods.items()}
+
+
+def _section(path: Path, key: str, default: dict[str, Any]) -> dict[str, Any]:
+    """:return: a top-level mapping of a DORA config (``default`` when it has none). :raises ValueError: when the
+    file is not a YAML mapping or the section is not one."""
+    section = read_yaml_mapping(path).get(key) or default
+    if not isinstance(section, dict):
+        raise ValueError(f"{path}: {key}: must be a mapping of names to entries, got a {type(section).__name__}.")
+    return dict(section)
 
 
 def merge(base: dict[str, Any], replacements: dict[str, Any]) -> dict[str, Any]:
@@ -382,7 +391,7 @@ def prepare_run(out: str | os.PathLike, settings: dict[str, Any]) -> Path:
     mine = json.loads(json.dumps(settings))
     methods = dict(mine["methods"])
     if run_file.is_file():
-        previous = json.loads(run_file.read_text())
+        previous = _read_run_file(run_file)
         previous.setdefault("methods", {})
         free = ("seeds", "methods", "checkpoint")  # may differ between runs of one folder
         shared = {k: v for k, v in mine.items() if k not in free}
@@ -404,7 +413,21 @@ def read_settings(out: str | os.PathLike) -> dict[str, Any]:
     run_file = Path(out) / RUN_FILE
     if not run_file.is_file():
         raise ValueError(f"{out} is not a run folder (no {RUN_FILE}): start one with `sb3-dora run --out {out}`.")
-    return json.loads(run_file.read_text())
+    return _read_run_file(run_file)
+
+
+def _read_run_file(run_file: Path) -> dict[str, Any]:
+    """:return: a run folder's settings. :raises ValueError: naming the file when it is damaged."""
+    try:
+        settings = json.loads(run_file.read_text())
+    except (ValueError, UnicodeDecodeError) as error:
+        raise ValueError(
+            f"{run_file} is damaged ({error}): it is the run's settings; restore it, or delete the run folder "
+            f"{run_file.parent} to start over."
+        ) from None
+    if not isinstance(settings, dict):
+        raise ValueError(f"{run_file} is damaged (not a JSON object): restore it, or delete {run_file.parent}.")
+    return settings
 
 
 # ------------------------------------------------------------------------------------------------------ stages

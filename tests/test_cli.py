@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import shutil
 from pathlib import Path
 
@@ -56,3 +57,36 @@ def test_version_names_the_package_and_its_main_dependencies(capsys: pytest.Capt
     printed = capsys.readouterr().out
     assert printed.startswith(f"sb3-dora {version('sb3-dora')} (")
     assert f"torch {version('torch')}" in printed and f"stable-baselines3 {version('stable-baselines3')}" in printed
+
+
+@pytest.mark.parametrize(
+    ("content", "message"),
+    [
+        ("presets: {quick: [1, 2}\n", r"is not valid YAML at line 1, column \d+: .*Fix the file"),
+        ("- a\n- b\n", r"holds a list, not a mapping"),
+        ("presets: [1, 2]\nmethods: [1, 2]\n", r"(presets|methods): must be a mapping"),
+    ],
+    ids=["syntax", "a-list", "a-list-of-presets"],
+)
+def test_a_bad_config_file_is_a_clear_error(
+    content: str, message: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    config = tmp_path / "dora.yml"
+    config.write_text(content)
+    for command in (["run", "--preset", "quickstart"], ["experiment", "no-debias", "--preset", "quickstart"]):
+        assert main([*command, "--config", str(config), "--out", str(tmp_path / "run")]) == 1
+        err = capsys.readouterr().err
+        assert str(config) in err and re.search(message, err), err
+    assert not (tmp_path / "run").exists()  # refused before any work
+
+
+def test_a_missing_config_or_a_damaged_run_file_is_named(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    missing = tmp_path / "nope.yml"
+    assert main(["run", "--preset", "quickstart", "--config", str(missing), "--out", str(tmp_path / "r")]) == 1
+    assert f"The config {missing} does not exist" in capsys.readouterr().err
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "run.json").write_text("{'env_id': ")
+    assert main(["report", "--out", str(run)]) == 1
+    err = capsys.readouterr().err
+    assert f"{run / 'run.json'} is damaged" in err and "delete the run folder" in err
