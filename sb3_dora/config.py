@@ -7,6 +7,7 @@ The configs ship inside the package (``sb3_dora.zoo_configs``, built from the re
 from __future__ import annotations
 
 import os
+import re
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -25,6 +26,28 @@ def default_config_path(name: str) -> Path:
     except ModuleNotFoundError:
         # Running from a checkout (the repository's sb3_dora/ shadows the installed package): use its copy.
         return Path(__file__).resolve().parents[1] / "zoo_configs" / f"{name}.yml"
+
+
+#: What a name from a config may be (a method, a variant, an experiment): it becomes a folder or file name in a run
+#: folder, so it may not hold a path separator or start with a dot.
+_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._+-]*")
+
+
+def check_name(name: object, what: str, where: str | os.PathLike) -> str:
+    """Refuse a config's name that would not stay inside the run folder as a file or folder name.
+
+    :param name: the name
+    :param what: what it names (``"method"``, ``"variant"``, ``"experiment"``)
+    :param where: the file it comes from, for the message
+    :return: the name
+    :raises ValueError: for a name with a path separator, a leading dot or other characters
+    """
+    if not isinstance(name, str) or _NAME.fullmatch(name) is None:
+        raise ValueError(
+            f"{where}: the {what} name {name!r} cannot be a folder name of a run (it becomes models/NAME/, "
+            "eval/NAME/, ...): use letters, digits, '.', '_', '+' and '-', starting with a letter or digit."
+        )
+    return name
 
 
 def read_yaml_mapping(path: str | os.PathLike, what: str = "config") -> dict[str, Any]:

@@ -30,7 +30,7 @@ import pandas as pd
 
 from sb3_dora import pipeline
 from sb3_dora.backends import DEFAULT_THREADS, make_backend
-from sb3_dora.config import default_config_path, read_yaml_mapping
+from sb3_dora.config import check_name, default_config_path, read_yaml_mapping
 
 #: Keys of an experiment in ``experiments.yml``.
 EXPERIMENT_KEYS = {"title", "source", "claim", "protocols", "variants", "requires", "figure", "paper"}
@@ -45,9 +45,11 @@ FIGURE_KINDS = ("curve", "bars", "latent")
 def _read(path: str | os.PathLike | None) -> tuple[Path, dict[str, Any]]:
     path = Path(path) if path is not None else default_config_path("experiments")
     content = read_yaml_mapping(path, "experiments file")
-    for key in ("experiments", "variants"):
+    for key, what in (("experiments", "experiment"), ("variants", "variant")):
         if not isinstance(content.get(key) or {}, dict):
             raise ValueError(f"{path}: {key}: must be a mapping of names to entries.")
+        for name in content.get(key) or {}:
+            check_name(name, what, path)  # each becomes a file or folder of the run (NAME.md, models/VARIANT/)
     return path, content
 
 

@@ -48,7 +48,7 @@ from tqdm.auto import tqdm
 from sb3_dora.atomic import written_atomically
 from sb3_dora.backends import DEFAULT_THREADS, Backend, Job, Notify, SerialBackend, make_backend
 from sb3_dora.checkpoint import CHECKPOINT_EVERY_MINUTES, CHECKPOINT_EVERY_STEPS
-from sb3_dora.config import default_config_path, load_hyperparams, read_yaml_mapping
+from sb3_dora.config import check_name, default_config_path, load_hyperparams, read_yaml_mapping
 from sb3_dora.data.storage import BEHAVIOUR_DESIGNS
 
 RUN_FILE = "run.json"
@@ -90,6 +90,7 @@ def load_methods(config: str | os.PathLike | None = None) -> dict[str, dict[str,
     path = Path(config) if config is not None else default_config_path("dora")
     methods = _section(path, "methods", {"dora": {}})
     for name, entries in methods.items():
+        check_name(name, "method", path)
         if entries is not None and not isinstance(entries, dict):
             raise ValueError(f"{path}: method {name!r} must be a mapping of DORA's arguments, got {entries!r}.")
     return {name: dict(entries or {}) for name, entries in methods.items()}

@@ -90,3 +90,22 @@ def test_a_missing_config_or_a_damaged_run_file_is_named(tmp_path: Path, capsys:
     assert main(["report", "--out", str(run)]) == 1
     err = capsys.readouterr().err
     assert f"{run / 'run.json'} is damaged" in err and "delete the run folder" in err
+
+
+@pytest.mark.parametrize("name", ["../../../tmp/x", "/tmp/x", ".hidden", "a/b"])
+def test_a_config_name_that_would_leave_the_run_folder_is_refused(
+    name: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import yaml
+
+    config = tmp_path / "dora.yml"
+    content = {"DoraPendulumGravity-v0": {"n_timesteps": 10}, "methods": {name: {}}, "presets": {"p": {}}}
+    config.write_text(yaml.safe_dump(content))
+    command = ["run", "--preset", "p", "--env", "DoraPendulumGravity-v0", "--config", str(config)]
+    assert main([*command, "--out", str(tmp_path / "run")]) == 1
+    assert f"the method name {name!r} cannot be a folder name of a run" in capsys.readouterr().err
+    experiments = tmp_path / "experiments.yml"
+    experiments.write_text(yaml.safe_dump({"experiments": {name: {"variants": ["dora"]}}}))
+    assert main(["experiment", "--list", "--experiments", str(experiments)]) == 1
+    assert f"the experiment name {name!r} cannot be a folder name" in capsys.readouterr().err
+    assert not (tmp_path / "run").exists() and not list(tmp_path.parent.glob("x"))
