@@ -43,6 +43,28 @@ class _PrintVersion(argparse.Action):
         parser.exit()
 
 
+def _positive_int(text: str) -> int:
+    """argparse's type of a count that must be positive: refused when the command is read, before any work."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
+    return value
+
+
+def _positive_float(text: str) -> float:
+    """argparse's type of a duration that must be positive (and finite)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
+    if not 0 < value < float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text}")
+    return value
+
+
 def _int_list(text: str) -> list[int]:
     try:
         return [int(part) for part in text.split(",") if part.strip()]
@@ -142,6 +164,11 @@ def _run_settings(args: argparse.Namespace) -> tuple[Path, dict]:
     )
     if args.command == "run":
         pipeline.check_report_requirements(settings)  # before minutes of work, not after them
+    elif not (out / "data").is_dir():  # a stage of a run that has no data yet: nothing to write run.json for
+        raise ValueError(
+            f"No data in {out / 'data'}: `sb3-dora {args.command}` works on a run's collected data; start the run "
+            f"with `sb3-dora run --out {out} --preset {settings['preset']}` (it collects first)."
+        )
     return pipeline.prepare_run(out, settings), settings
 
 
@@ -247,10 +274,13 @@ def build_parser() -> argparse.ArgumentParser:
     collect.add_argument("--config", default=None, help="rl-zoo SAC config (default: zoo_configs/sac.yml)")
     collect.add_argument("--no-progress", action="store_true", help="no progress bar")
     collect.add_argument(
-        "--checkpoint-every-steps", type=int, default=None, help="SAC steps between two checkpoints of a task"
+        "--checkpoint-every-steps", type=_positive_int, default=None, help="SAC steps between two checkpoints of a task"
     )
     collect.add_argument(
-        "--checkpoint-every-minutes", type=float, default=None, help="minutes between two checkpoints of a task"
+        "--checkpoint-every-minutes",
+        type=_positive_float,
+        default=None,
+        help="minutes between two checkpoints of a task",
     )
     _add_backend_arguments(collect)
     collect.set_defaults(func=_cmd_collect)
@@ -306,10 +336,13 @@ def build_parser() -> argparse.ArgumentParser:
             _add_backend_arguments(stage)
         if name in ("run", "train"):
             stage.add_argument(
-                "--checkpoint-every-steps", type=int, default=None, help="gradient steps between two checkpoints"
+                "--checkpoint-every-steps",
+                type=_positive_int,
+                default=None,
+                help="gradient steps between two checkpoints",
             )
             stage.add_argument(
-                "--checkpoint-every-minutes", type=float, default=None, help="minutes between two checkpoints"
+                "--checkpoint-every-minutes", type=_positive_float, default=None, help="minutes between two checkpoints"
             )
         stage.set_defaults(func=_cmd_run)
 
@@ -332,8 +365,12 @@ def build_parser() -> argparse.ArgumentParser:
     experiment.add_argument("--device", default=None, help=DEVICE_HELP)
     experiment.add_argument("--n-jobs", type=int, default=2, help="jobs at once")
     experiment.add_argument("--threads", type=int, default=1, help="torch threads of each job")
-    experiment.add_argument("--checkpoint-every-steps", type=int, default=None, help="steps between checkpoints")
-    experiment.add_argument("--checkpoint-every-minutes", type=float, default=None, help="minutes between checkpoints")
+    experiment.add_argument(
+        "--checkpoint-every-steps", type=_positive_int, default=None, help="steps between checkpoints"
+    )
+    experiment.add_argument(
+        "--checkpoint-every-minutes", type=_positive_float, default=None, help="minutes between checkpoints"
+    )
     experiment.add_argument("--no-progress", action="store_true", help="no progress bars")
     _add_backend_arguments(experiment)
     experiment.set_defaults(func=_cmd_experiment)

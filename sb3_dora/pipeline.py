@@ -271,6 +271,9 @@ def resolve_settings(
     unknown = sorted(set(checkpoint) - set(DEFAULT_CHECKPOINT))
     if unknown:
         raise ValueError(f"Preset {preset!r}: unknown checkpoint keys {unknown}; use every_steps, every_minutes.")
+    for key, value in checkpoint.items():
+        if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0):
+            raise ValueError(f"Preset {preset!r}: checkpoint {key} must be a positive number or null, got {value!r}.")
     env_id = env_id or chosen.get("env")
     if env_id is None:
         raise ValueError(f"Preset {preset!r} names no env: pass --env, e.g. --env DoraCheetahGravity-v0.")

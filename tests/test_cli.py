@@ -109,3 +109,31 @@ def test_a_config_name_that_would_leave_the_run_folder_is_refused(
     assert main(["experiment", "--list", "--experiments", str(experiments)]) == 1
     assert f"the experiment name {name!r} cannot be a folder name" in capsys.readouterr().err
     assert not (tmp_path / "run").exists() and not list(tmp_path.parent.glob("x"))
+
+
+def test_bad_arguments_are_refused_before_any_work(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    for command in (
+        ["run", "--checkpoint-every-minutes", "-1", "--out", str(tmp_path / "run")],
+        ["collect", "--env", "DoraPendulumGravity-v0", "--checkpoint-every-steps", "0", "--out", str(tmp_path / "c")],
+        ["experiment", "no-debias", "--checkpoint-every-steps", "x", "--out", str(tmp_path / "e")],
+    ):
+        with pytest.raises(SystemExit) as refused:
+            main(command)
+        assert refused.value.code == 2
+        assert "expected a positive" in capsys.readouterr().err
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert main(["train", "--out", str(empty), "--preset", "quickstart"]) == 1
+    assert f"No data in {empty / 'data'}" in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["empty"] and not list(empty.iterdir())  # nothing written
+
+
+def test_a_presets_checkpoint_frequency_is_checked(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    import yaml
+
+    config = tmp_path / "dora.yml"
+    preset = {"env": "DoraPendulumGravity-v0", "checkpoint": {"every_steps": 0}}
+    config.write_text(yaml.safe_dump({"DoraPendulumGravity-v0": {"n_timesteps": 10}, "presets": {"p": preset}}))
+    assert main(["run", "--preset", "p", "--config", str(config), "--out", str(tmp_path / "run")]) == 1
+    assert "Preset 'p': checkpoint every_steps must be a positive number or null, got 0" in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()
