@@ -324,7 +324,58 @@ class OfflineAlgorithm(BaseAlgorithm):
         :return: the model
         """
         dataset = kwargs.pop("dataset", None)
+        if isinstance(path, (str, os.PathLike)):
+            _check_saved_algorithm(cls, Path(path))
         model = super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)
         if dataset is not None:
             model.set_dataset(dataset)
         return model
+
+
+#: Where a saved policy's class comes from -> the loader of its models (for the message of a wrong ``load``).
+_LOADERS = {
+    "sb3_dora.dora.policies": "sb3_dora.DORA.load",
+    "sb3_dora.promptdt.policies": "sb3_dora.PromptDT.load",
+}
+
+
+def _saved_policy_class(path: Path) -> tuple[str, str] | None:
+    """:return: the module and name of the policy class an SB3 zip was saved with, read from its JSON ``data``
+    (nothing is unpickled), or None when the file does not say (SB3's load then reports what is wrong)."""
+    import json
+    import re
+    import zipfile
+
+    path = path if path.suffix == ".zip" or path.is_file() else path.with_suffix(".zip")
+    try:
+        with zipfile.ZipFile(path) as archive:
+            entry = json.loads(archive.read("data")).get("policy_class") or {}
+    except (OSError, KeyError, ValueError, zipfile.BadZipFile):
+        return None
+    match = re.match(r"<function (\w+)\.__init__", str(entry.get("__init__", "")))
+    module = entry.get("__module__")
+    return (module, match.group(1) if match else "?") if isinstance(module, str) else None
+
+
+def _check_saved_algorithm(cls: type, path: Path) -> None:
+    """Refuse, before anything is unpickled, a zip that another algorithm saved (an SB3 SAC, a PromptDT for
+    ``DORA.load``), naming the loader that reads it.
+
+    :raises ValueError: for a model of another algorithm
+    """
+    saved = _saved_policy_class(path)
+    if saved is None:
+        return
+    module, name = saved
+    mine = {policy.__module__ for policy in getattr(cls, "policy_aliases", {}).values()}
+    if module in mine:
+        return
+    loader = _LOADERS.get(module)
+    if loader is None and module.split(".")[0] in ("stable_baselines3", "sb3_contrib"):
+        algorithm = module.split(".")[-2].upper() if module.count(".") >= 2 else "the algorithm's"
+        loader = f"{module.split('.')[0]}.{algorithm}.load"
+    if loader is not None:
+        raise ValueError(
+            f"{path} holds a model of another algorithm (its policy is {module}.{name}), not a {cls.__name__}: "
+            f"load it with {loader}."
+        )

@@ -178,3 +178,18 @@ def test_sb3_evaluate_policy_drives_prompt_dt(random_collected: Path) -> None:
     env = gym.make("DoraPendulumGravity-v0", split="nonstationary")
     returns, lengths = evaluate_policy(model, env, n_eval_episodes=2, return_episode_rewards=True)
     assert len(returns) == 2 and all(np.isfinite(returns)) and all(n >= 1 for n in lengths)
+
+
+def test_loading_another_algorithms_zip_names_the_right_loader(trained_dora, collected: Path, tmp_path: Path) -> None:
+    from sb3_dora import DORA
+
+    trained_dora.save(tmp_path / "dora.zip")
+    PromptDT(dataset=two_tasks(), **SMALL).save(tmp_path / "promptdt.zip")
+    with pytest.raises(ValueError, match=r"dora.zip holds a model of another algorithm .* load it with sb3_dora.DORA"):
+        PromptDT.load(tmp_path / "dora.zip")
+    with pytest.raises(ValueError, match=r"PromptDTPolicy\), not a DORA: load it with sb3_dora.PromptDT.load"):
+        DORA.load(tmp_path / "promptdt")  # SB3's convention: the .zip may be left out
+    sac = collected / "task_00" / "sac_model.zip"
+    with pytest.raises(ValueError, match=r"sac.policies.SACPolicy\), not a DORA: load it with stable_baselines3.SAC"):
+        DORA.load(sac)
+    assert isinstance(DORA.load(tmp_path / "dora.zip"), DORA)  # its own loads as before
