@@ -313,6 +313,9 @@ class OfflineAlgorithm(BaseAlgorithm):
     ) -> SelfOffline:
         """Load a saved model or checkpoint (no dataset needed to predict).
 
+        As SB3's ``load``, this unpickles parts of the zip, which can run code: load only files you trust. A zip that
+        another algorithm saved is refused before anything is unpickled.
+
         :param path: the SB3 zip
         :param env: optional env (its spaces must match)
         :param device: where to load it
