@@ -859,7 +859,51 @@ def report_stage(
     _tracking_figure({m: traces[m, seeds[0]] for m in methods}, figures, env_id)
     _write_atomic(out / "diagnostics.json", json.dumps(diagnostics, indent=2))
     markdown = _report_markdown(settings, seeds, methods, results, table, diagnostics, figures, policies is not None)
-    return _write_atomic(out / "report.md", markdown + "\n".join(curves_section(out, settings, seeds, methods)))
+    sections = [*comparison_section(results, figures, env_id), *curves_section(out, settings, seeds, methods)]
+    return _write_atomic(out / "report.md", markdown + "\n".join(sections))
+
+
+def comparison_section(results: pd.DataFrame, figures: Path, env_id: str) -> list[str]:
+    """The report's method comparison (rliable): probability of improvement of each method over ``cql`` and over
+    ``dora``, the optimality gap, and the performance profiles (``figures/performance_profiles.png``; the numbers in
+    ``figures/comparison_*.csv``). No lines for a run of one method.
+
+    :return: the section's markdown lines
+    """
+    from sb3_dora import plotting
+    from sb3_dora.comparison import optimality_gap, performance_profiles, probability_of_improvement
+
+    if results["method"].nunique() < 2:
+        return []
+    improvement = probability_of_improvement(results, references=("cql", "dora"))
+    gaps = optimality_gap(results)
+    profiles = performance_profiles(results)
+    _write_csv(improvement, figures / "comparison_improvement.csv")
+    _write_csv(gaps, figures / "comparison_optimality_gap.csv")
+    _write_csv(profiles, figures / "comparison_profiles.csv")
+    plotting.plot_performance_profiles(
+        profiles, figures / "performance_profiles.png", f"{env_id}: performance profiles"
+    )
+    lines = [
+        "## Method comparison (rliable)",
+        "",
+        "95% stratified-bootstrap intervals over seeds (P(X > Y): 200 replications, the others 2,000). P(X > Y): the "
+        "chance that a run of X beats a run of Y on a "
+        "test task drawn at random (0.5: a tie). Optimality gap: the mean shortfall of the normalised return below "
+        "100 (lower is better).",
+        "",
+    ]
+    if not improvement.empty:
+        lines += ["| protocol | X | Y | P(X > Y) |", "|---|---|---|---|"]
+        lines += [
+            f"| {r.protocol} | {r.method} | {r.reference} | {r.probability:.2f} [{r.low:.2f}, {r.high:.2f}] |"
+            for r in improvement.itertuples()
+        ]
+        lines.append("")
+    lines += ["| protocol | method | optimality gap |", "|---|---|---|"]
+    lines += [f"| {r.protocol} | {r.method} | {r.gap:.1f} [{r.low:.1f}, {r.high:.1f}] |" for r in gaps.itertuples()]
+    lines += ["", "![Performance profiles](figures/performance_profiles.png)", ""]
+    return lines
 
 
 def read_curves(out: Path, seeds: Sequence[int], methods: Sequence[str]) -> pd.DataFrame | None:

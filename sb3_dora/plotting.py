@@ -271,3 +271,27 @@ def plot_learning_curves(intervals: pd.DataFrame, path: str | os.PathLike, title
     if title:
         fig.suptitle(title)
     return _save(fig, path)
+
+
+def plot_performance_profiles(profiles: pd.DataFrame, path: str | os.PathLike, title: str = "") -> Path:
+    """Performance profiles (rliable): the fraction of (seed, task) scores above each threshold tau, a panel per
+    protocol and a line per method, with the 95% bootstrap interval as a band.
+
+    :param profiles: from :func:`sb3_dora.comparison.performance_profiles` (one env)
+    :param path: the PNG to write
+    :param title: the figure's title
+    :return: the path written
+    """
+    plt = _pyplot()
+    protocols = list(dict.fromkeys(profiles["protocol"]))
+    fig, axes = plt.subplots(1, len(protocols), figsize=(4.2 * len(protocols), 3.4), squeeze=False, sharey=True)
+    for ax, protocol in zip(axes[0], protocols, strict=True):
+        for method, rows in profiles[profiles["protocol"] == protocol].groupby("method", sort=False):
+            (line,) = ax.plot(rows["tau"], rows["fraction"], label=method)
+            ax.fill_between(rows["tau"], rows["low"], rows["high"], color=line.get_color(), alpha=0.2)
+        ax.set(xlabel="normalised return tau", title=protocol)
+    axes[0][0].set_ylabel("fraction of runs with score > tau")
+    axes[0][-1].legend(fontsize="small")
+    if title:
+        fig.suptitle(title)
+    return _save(fig, path)

@@ -368,6 +368,12 @@ def test_a_run_with_curves_on_shared_behaviour_data(tmp_path: Path) -> None:
     assert "## Learning curves" in report and "figures/learning_curves.png" in report
     assert "| iid | oracle |" in report and "| ns10 | oracle |" in report
     assert (out / "figures" / "learning_curves.png").read_bytes()[:4] == b"\x89PNG"
+    # rliable's comparison of the two methods: oracle against cql (no dora in this run), both optimality gaps.
+    assert "## Method comparison (rliable)" in report and "| iid | oracle | cql |" in report
+    assert "| ns10 | cql | " in report.split("| protocol | method | optimality gap |")[1]
+    assert (out / "figures" / "performance_profiles.png").read_bytes()[:4] == b"\x89PNG"
+    improvement = pd.read_csv(out / "figures" / "comparison_improvement.csv")
+    assert sorted(zip(improvement.method, improvement.reference, strict=True)) == [("oracle", "cql")] * 2
     intervals = pd.read_csv(out / "figures" / "learning_curves.csv")
     assert len(intervals) == 2 * 2 * 2  # methods x protocols x steps
     # A second run reuses the trainings and their curves: nothing is trained or evaluated again.
