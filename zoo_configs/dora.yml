@@ -314,6 +314,21 @@ presets:
         batch_size: 128
         policy_kwargs:
           net_arch: [64, 64]
+  # The same data at half the training budget (10,000 CQL steps, a point every 1,000): where the oracle's lead,
+  # if there is one, shows early, at half the CPU time.
+  context-value-short:
+    <<: *context_value
+    dora:
+      n_timesteps: 10000
+      encoder_steps: 5000
+      batch_size: 256
+      cql_n_actions: 4
+      policy_kwargs:
+        net_arch: [64, 64]
+    curve:
+      eval_every_steps: 1000
+      protocols: [iid, ns50]
+      n_episodes: 1
   # The paper's protocol: its budgets (zoo_configs/sac.yml and the entries above) and five seeds.
   paper:
     seeds: [0, 1, 2, 3, 4]
