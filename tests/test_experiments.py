@@ -120,7 +120,7 @@ def test_the_papers_experiments_resolve_to_the_settings_they_name() -> None:
 def test_every_paper_value_names_a_variant_and_protocol_of_its_experiment() -> None:
     families = set(nonstationary_envs.FAMILIES)
     expected = {"table1", "table2", "table5", "table6", "table7", "table8", "beta", "history", "no-debias"}
-    assert expected | {"no-distortion", "omrl-context"} == set(experiments.load_experiments())
+    assert expected | {"no-distortion", "omrl-context", "context-value"} == set(experiments.load_experiments())
     for name, spec in experiments.load_experiments().items():
         assert set(spec["protocols"]) <= set(PROTOCOLS), name
         assert spec.get("source"), name
