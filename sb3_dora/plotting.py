@@ -247,6 +247,28 @@ def plot_study_bars(table: pd.DataFrame, path: str | os.PathLike, title: str = "
     return _save(fig, path)
 
 
+def _banded_panels(
+    frame: pd.DataFrame, x: str, y: str, labels: tuple[str, str], path: str | os.PathLike, title: str, marker: str
+) -> Path:
+    """A panel per protocol and a line per method of ``y`` against ``x``, its interval (``low``, ``high`` or
+    ``iqm_low``, ``iqm_high``) as a band."""
+    plt = _pyplot()
+    low, high = ("iqm_low", "iqm_high") if "iqm_low" in frame.columns else ("low", "high")
+    protocols = list(dict.fromkeys(frame["protocol"]))
+    fig, axes = plt.subplots(1, len(protocols), figsize=(4.6 * len(protocols), 3.6), squeeze=False, sharey=True)
+    for ax, protocol in zip(axes[0], protocols, strict=True):
+        for method, rows in frame[frame["protocol"] == protocol].groupby("method", sort=False):
+            rows = rows.sort_values(x)
+            (line,) = ax.plot(rows[x], rows[y], marker=marker, markersize=3, label=method)
+            ax.fill_between(rows[x], rows[low], rows[high], color=line.get_color(), alpha=0.2)
+        ax.set(xlabel=labels[0], title=protocol)
+    axes[0][0].set_ylabel(labels[1])
+    axes[0][-1].legend(fontsize="small")
+    if title:
+        fig.suptitle(title)
+    return _save(fig, path)
+
+
 def plot_learning_curves(intervals: pd.DataFrame, path: str | os.PathLike, title: str = "") -> Path:
     """Learning curves: normalised return against gradient steps, a panel per protocol and a line per method,
     the interquartile mean over seeds x tasks with its 95% bootstrap interval as a band (as rliable draws them).
@@ -256,21 +278,8 @@ def plot_learning_curves(intervals: pd.DataFrame, path: str | os.PathLike, title
     :param title: the figure's title
     :return: the path written
     """
-    plt = _pyplot()
-    protocols = list(dict.fromkeys(intervals["protocol"]))
-    fig, axes = plt.subplots(1, len(protocols), figsize=(4.6 * len(protocols), 3.6), squeeze=False, sharey=True)
-    for ax, protocol in zip(axes[0], protocols, strict=True):
-        rows = intervals[intervals["protocol"] == protocol]
-        for method, curve in rows.groupby("method", sort=False):
-            curve = curve.sort_values("step")
-            (line,) = ax.plot(curve["step"], curve["iqm"], marker="o", markersize=3, label=method)
-            ax.fill_between(curve["step"], curve["iqm_low"], curve["iqm_high"], color=line.get_color(), alpha=0.2)
-        ax.set(xlabel="gradient steps", title=protocol)
-    axes[0][0].set_ylabel("normalised return (IQM, 95% CI)")
-    axes[0][-1].legend(fontsize="small")
-    if title:
-        fig.suptitle(title)
-    return _save(fig, path)
+    labels = ("gradient steps", "normalised return (IQM, 95% CI)")
+    return _banded_panels(intervals, "step", "iqm", labels, path, title, marker="o")
 
 
 def plot_performance_profiles(profiles: pd.DataFrame, path: str | os.PathLike, title: str = "") -> Path:
@@ -282,16 +291,5 @@ def plot_performance_profiles(profiles: pd.DataFrame, path: str | os.PathLike, t
     :param title: the figure's title
     :return: the path written
     """
-    plt = _pyplot()
-    protocols = list(dict.fromkeys(profiles["protocol"]))
-    fig, axes = plt.subplots(1, len(protocols), figsize=(4.2 * len(protocols), 3.4), squeeze=False, sharey=True)
-    for ax, protocol in zip(axes[0], protocols, strict=True):
-        for method, rows in profiles[profiles["protocol"] == protocol].groupby("method", sort=False):
-            (line,) = ax.plot(rows["tau"], rows["fraction"], label=method)
-            ax.fill_between(rows["tau"], rows["low"], rows["high"], color=line.get_color(), alpha=0.2)
-        ax.set(xlabel="normalised return tau", title=protocol)
-    axes[0][0].set_ylabel("fraction of runs with score > tau")
-    axes[0][-1].legend(fontsize="small")
-    if title:
-        fig.suptitle(title)
-    return _save(fig, path)
+    labels = ("normalised return tau", "fraction of runs with score > tau")
+    return _banded_panels(profiles, "tau", "fraction", labels, path, title, marker="")
