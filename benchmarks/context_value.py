@@ -37,11 +37,14 @@ def _data_table(run: Path) -> tuple[pd.DataFrame, str]:
         meta = json.loads(meta_file.read_text())
         design = meta["collection"].get("design", "per-task")
         returns = np.asarray(meta["episode_returns"], dtype=float)
+        lengths = np.asarray(meta["episode_lengths"], dtype=int)
         rows.append(
             {
                 "task": meta["task"]["index"],
                 "u": meta["task"]["log_scale"],
                 "episodes": len(returns),
+                "full": int((lengths >= 1000).sum()),
+                "in_full": float(lengths[lengths >= 1000].sum() / max(int(meta["n_transitions"]), 1)),
                 "best": float(returns.max()) if len(returns) else float("nan"),
                 "median": float(np.median(returns)) if len(returns) else float("nan"),
             }
