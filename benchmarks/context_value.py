@@ -105,9 +105,13 @@ def run_section(run: Path, log: Path | None) -> list[str]:
             f"{data['best'].max():.0f} (median over tasks {data['best'].median():.0f}); median episode return per "
             f"task from {data['median'].min():.0f} to {data['median'].max():.0f}.",
             "",
-            "| task | u | episodes | best return | median return |",
-            "|---|---|---|---|---|",
-            *(f"| {r.task} | {r.u:+.2f} | {r.episodes} | {r.best:.0f} | {r.median:.0f} |" for r in data.itertuples()),
+            "| task | u | episodes | 1000-step episodes | transitions in them | best return | median return |",
+            "|---|---|---|---|---|---|---|",
+            *(
+                f"| {r.task} | {r.u:+.2f} | {r.episodes} | {r.full} | {100 * r.in_full:.0f}% | {r.best:.0f} | "
+                f"{r.median:.0f} |"
+                for r in data.itertuples()
+            ),
             "",
         ]
     return lines
