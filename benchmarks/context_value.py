@@ -52,11 +52,18 @@ def _data_table(run: Path) -> tuple[pd.DataFrame, str]:
     return pd.DataFrame(rows), design
 
 
-def _wall_time(log: Path | None) -> str:
-    if log is None or not log.is_file():
+def _wall_time(run: Path, log: Path | None) -> str:
+    """The run's wall time from its ``/usr/bin/time -v`` log, else the span of its files' times (a run that was
+    stopped, or run in parts)."""
+    if log is not None and log.is_file():
+        match = re.search(r"Elapsed \(wall clock\) time \(h:mm:ss or m:ss\): (\S+)", log.read_text())
+        if match:
+            return match.group(1)
+    stamps = [p.stat().st_mtime for p in [*run.glob("data/task_*/meta.json"), *run.glob("eval/*/*.csv")]]
+    if not stamps:
         return "-"
-    match = re.search(r"Elapsed \(wall clock\) time \(h:mm:ss or m:ss\): (\S+)", log.read_text())
-    return match.group(1) if match else "unfinished"
+    minutes = (max(stamps) - min(stamps)) / 60
+    return f"{minutes:.0f} min from the first collected task to the last evaluation (no complete time log)"
 
 
 def run_section(run: Path, log: Path | None) -> list[str]:
@@ -69,7 +76,7 @@ def run_section(run: Path, log: Path | None) -> list[str]:
         f"## {settings['env_id']}, {design} behaviour data (`{run.name}`, preset `{settings['preset']}`)",
         "",
         f"Seeds {', '.join(map(str, settings['seeds']))}; {settings['n_timesteps']} gradient steps; wall time of "
-        f"the whole run (collection included): {_wall_time(log)}.",
+        f"the whole run (collection included): {_wall_time(run, log)}.",
         "",
     ]
     if curves is not None:
