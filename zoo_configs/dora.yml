@@ -329,6 +329,22 @@ presets:
       eval_every_steps: 1000
       protocols: [iid, ns50]
       n_episodes: 1
+  # The seven encoder methods where a context is measured to pay: Pendulum-gravity on the paper's per-task
+  # behaviour data at the context-value preset's budget, where the oracle's IQM interval lies above cql's from
+  # 16,000 CQL steps on (benchmarks/context_value.md). Its seven-method results are not measured yet.
+  benchmark:
+    <<: *context_value
+    methods:
+      dora: {}
+      dora-nodebias: {}
+      escp: {}
+      focal: {}
+      corro:
+        policy_kwargs:
+          context_encoder_kwargs:
+            cvae_epochs: 10
+      cql: {}
+      oracle: {}
   # The paper's protocol: its budgets (zoo_configs/sac.yml and the entries above) and five seeds.
   paper:
     seeds: [0, 1, 2, 3, 4]
