@@ -105,6 +105,11 @@ def test_bad_presets_are_named(tiny_config: Path) -> None:
     paper = pipeline.resolve_settings("DoraCheetahGravity-v0", "paper")
     assert paper["dora"]["beta"] == 0.2 and paper["dora"]["encoder_steps"] == 2_000_000
     assert paper["seeds"] == [0, 1, 2, 3, 4]
+    for name in packaged:  # every packaged preset resolves, with its own env or one given
+        settings = pipeline.resolve_settings("DoraPendulumActuator-v0" if name == "paper" else None, name)
+        assert settings["n_timesteps"] > 0 and settings["methods"]
+    shared = pipeline.resolve_settings(None, "context-value-shared")
+    assert shared["collect"]["design"] == "shared" and shared["curve"]["eval_every_steps"] == 2000
 
 
 def test_report_without_behaviour_models_skips_the_debias_study(finished_run: Path, tmp_path: Path) -> None:
