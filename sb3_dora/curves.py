@@ -72,6 +72,26 @@ def untouched_training_state(model: Any) -> Iterator[None]:
             module.training = mode
 
 
+def check_curve_settings(eval_every_steps: Any, protocols: Sequence[str], n_episodes: Any) -> None:
+    """Refuse curve settings that cannot run (the pipeline checks a preset's with this before any work).
+
+    :raises ValueError: naming the setting, its value and what it must be
+    """
+    from sb3_dora.evaluation import PROTOCOLS
+
+    if (
+        isinstance(eval_every_steps, bool)
+        or not isinstance(eval_every_steps, (int, np.integer))
+        or eval_every_steps < 1
+    ):
+        raise ValueError(f"eval_every_steps must be a positive integer, got {eval_every_steps!r}.")
+    unknown = [p for p in protocols if p not in PROTOCOLS]
+    if unknown or not protocols:
+        raise ValueError(f"Unknown curve protocols {unknown or list(protocols)}: use some of {', '.join(PROTOCOLS)}.")
+    if isinstance(n_episodes, bool) or not isinstance(n_episodes, (int, np.integer)) or n_episodes < 1:
+        raise ValueError(f"n_episodes must be a positive integer, got {n_episodes!r}.")
+
+
 class LearningCurveCallback(BaseCallback):
     """Evaluate the model every ``eval_every_steps`` gradient steps of ``learn``, keeping the curve.
 
@@ -106,17 +126,7 @@ class LearningCurveCallback(BaseCallback):
         verbose: int = 0,
     ) -> None:
         super().__init__(verbose)
-        from sb3_dora.evaluation import PROTOCOLS
-
-        if isinstance(eval_every_steps, bool) or int(eval_every_steps) != eval_every_steps or eval_every_steps < 1:
-            raise ValueError(f"eval_every_steps must be a positive integer, got {eval_every_steps!r}.")
-        unknown = [p for p in protocols if p not in PROTOCOLS]
-        if unknown or not protocols:
-            raise ValueError(
-                f"Unknown curve protocols {unknown or list(protocols)}: use some of {', '.join(PROTOCOLS)}."
-            )
-        if int(n_episodes) < 1:
-            raise ValueError(f"n_episodes must be at least 1, got {n_episodes!r}.")
+        check_curve_settings(eval_every_steps, protocols, n_episodes)
         self.env_id = env_id
         self.eval_every_steps = int(eval_every_steps)
         self.return_range = (float(return_range[0]), float(return_range[1]))

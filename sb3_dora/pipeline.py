@@ -332,7 +332,7 @@ CURVE_DEFAULTS = {"protocols": ["iid"], "n_episodes": 1}
 
 def _curve_settings(preset: str, curve: dict[str, Any] | None) -> dict[str, Any] | None:
     """A preset's learning-curve settings, checked, with their defaults (None when it asks for no curve)."""
-    from sb3_dora.evaluation import PROTOCOLS
+    from sb3_dora.curves import check_curve_settings
 
     if curve is None:
         return None
@@ -342,12 +342,10 @@ def _curve_settings(preset: str, curve: dict[str, Any] | None) -> dict[str, Any]
             f"Preset {preset!r}: unknown curve keys {unknown}; use eval_every_steps, protocols, n_episodes."
         )
     curve = {**CURVE_DEFAULTS, **curve}
-    every = curve.get("eval_every_steps")
-    if isinstance(every, bool) or not isinstance(every, int) or every < 1:
-        raise ValueError(f"Preset {preset!r}: curve.eval_every_steps must be a positive integer, got {every!r}.")
-    bad = [p for p in curve["protocols"] if p not in PROTOCOLS]
-    if bad or not curve["protocols"]:
-        raise ValueError(f"Preset {preset!r}: unknown curve protocols {bad}; use some of {', '.join(PROTOCOLS)}.")
+    try:
+        check_curve_settings(curve.get("eval_every_steps"), curve["protocols"], curve["n_episodes"])
+    except ValueError as error:
+        raise ValueError(f"Preset {preset!r}: curve: {error}") from None
     return curve
 
 
