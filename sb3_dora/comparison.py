@@ -16,12 +16,13 @@ caller as it was.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator, Sequence
-from contextlib import contextmanager
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
 import pandas as pd
+
+from sb3_dora.evaluation import seeded_global_numpy
 
 #: The normalised score at which the optimality gap is zero: the best episode of the offline datasets.
 OPTIMAL_SCORE = 100.0
@@ -33,16 +34,6 @@ def _rliable() -> tuple[Any, Any]:
     except ImportError as error:
         raise ImportError('The method comparison needs rliable: pip install "sb3-dora[eval]"') from error
     return library, metrics
-
-
-@contextmanager
-def _seeded(seed: int) -> Iterator[None]:
-    state = np.random.get_state()
-    np.random.seed(seed)
-    try:
-        yield
-    finally:
-        np.random.set_state(state)
 
 
 def score_matrices(results: pd.DataFrame) -> dict[tuple[str, str], dict[str, np.ndarray]]:
@@ -61,7 +52,7 @@ def score_matrices(results: pd.DataFrame) -> dict[tuple[str, str], dict[str, np.
 
 def _interval(scores: dict[str, Any], func: Callable[..., np.ndarray], reps: int, seed: int) -> tuple[dict, dict]:
     library, _ = _rliable()
-    with _seeded(seed):
+    with seeded_global_numpy(seed):
         return library.get_interval_estimates(scores, func, reps=reps)
 
 
@@ -149,7 +140,7 @@ def performance_profiles(
             if taus is None
             else np.asarray(taus, dtype=np.float64)
         )
-        with _seeded(seed):
+        with seeded_global_numpy(seed):
             profiles, intervals = library.create_performance_profile(by_method, grid, reps=reps)
         for method in by_method:
             for i, tau in enumerate(grid):

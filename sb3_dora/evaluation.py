@@ -15,7 +15,8 @@ returns of the offline datasets (``MultiTaskDataset.return_range()``).
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any
 
@@ -255,6 +256,21 @@ def evaluate(
     return results, (pd.concat(traces, ignore_index=True) if traces else None)
 
 
+@contextmanager
+def seeded_global_numpy(seed: int) -> Iterator[None]:
+    """Within the block numpy's global generator is seeded with ``seed``; afterwards it is as the caller had it.
+
+    rliable's bootstraps draw from the global generator (its ``random_state=`` still draws from it too, measured),
+    so each estimate is seeded this way.
+    """
+    state = np.random.get_state()
+    np.random.seed(seed)
+    try:
+        yield
+    finally:
+        np.random.set_state(state)
+
+
 def _seed_scores(results: pd.DataFrame) -> pd.Series:
     """Each seed's score: its mean normalised return over the protocol's tasks and episodes."""
     keys = ["env_id", "method", "protocol", "seed"]
@@ -279,19 +295,13 @@ def interquartile_means(results: pd.DataFrame, reps: int = 2000, seed: int = 0) 
     except ImportError as error:  # an optional dependency: the extra pins the versions rliable works with
         raise ImportError('The interquartile mean needs rliable: pip install "sb3-dora[eval]"') from error
     rows = []
-    caller_state = np.random.get_state()
     for (env_id, method, protocol), group in results.groupby(["env_id", "method", "protocol"], sort=False):
         matrix = group.pivot_table(index="seed", columns="task", values="normalized_return", aggfunc="mean")
         scores = {method: matrix.to_numpy(dtype=np.float64)}
-        # rliable's bootstrap draws from numpy's global generator (its random_state= still draws from it too): it
-        # is seeded here and given back to the caller as it was below.
-        np.random.seed(seed)
-        try:
+        with seeded_global_numpy(seed):
             point, interval = rly.get_interval_estimates(
                 scores, lambda x: np.array([metrics.aggregate_iqm(x)]), reps=reps
             )
-        finally:
-            np.random.set_state(caller_state)
         rows.append(
             {
                 "env_id": env_id,
