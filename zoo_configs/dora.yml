@@ -329,6 +329,36 @@ presets:
       eval_every_steps: 1000
       protocols: [iid, ns50]
       n_episodes: 1
+  # The context-value study on the MuJoCo families (Cheetah-gravity, Cheetah-dof, Hopper-gravity) at what a 2-core
+  # CPU collects and trains in about 40 minutes a data design: 10 tasks x 10,000 SAC transitions (SAC 2 x 64),
+  # 10,000 CQL steps (2 x 64, batch 256), a point every 2,000 steps on iid and ns50; 3 seeds. Name the family with
+  # --env. -shared: the same on the shared behaviour design.
+  context-value-mujoco: &context_value_mujoco
+    <<: *context_value
+    collect:
+      transitions: 10000
+      sac:
+        learning_starts: 2000
+        batch_size: 128
+        policy_kwargs:
+          net_arch: [64, 64]
+    dora:
+      n_timesteps: 10000
+      encoder_steps: 5000
+      batch_size: 256
+      cql_n_actions: 4
+      policy_kwargs:
+        net_arch: [64, 64]
+  context-value-mujoco-shared:
+    <<: *context_value_mujoco
+    collect:
+      design: shared
+      transitions: 10000
+      sac:
+        learning_starts: 2000
+        batch_size: 128
+        policy_kwargs:
+          net_arch: [64, 64]
   # The seven encoder methods where a context is measured to pay: Pendulum-gravity on the paper's per-task
   # behaviour data at the context-value preset's budget, where the oracle's IQM interval lies above cql's from
   # 16,000 CQL steps on (benchmarks/context_value.md). Its seven-method results are not measured yet.
