@@ -27,6 +27,7 @@ import torch as th
 from stable_baselines3.common.logger import CSVOutputFormat, Logger, configure
 
 from sb3_dora.atomic import written_atomically
+from sb3_dora.trust import UntrustedFileError
 
 #: Defaults: cheap against the training (see benchmarks/RESULTS.md, "Checkpoint cost").
 CHECKPOINT_EVERY_STEPS = 10_000
@@ -178,6 +179,10 @@ def load_latest(path: str | os.PathLike, load: Callable[[Path], Model]) -> tuple
             continue
         try:
             model = load(candidate)
+        except UntrustedFileError as error:  # not damaged: a file that names code; never replaced by a new one
+            raise UntrustedFileError(
+                f"{error} The checkpoint is left as it is: delete {candidate} to start from the beginning."
+            ) from None
         except Exception as error:  # a truncated or corrupt zip fails in zipfile, torch or pickle: any of them
             notes.append(f"checkpoint {candidate} is damaged and was skipped ({type(error).__name__}: {error})")
             continue

@@ -11,6 +11,7 @@ from contextlib import contextmanager
 from pathlib import Path
 
 from sb3_dora.data.storage import BEHAVIOUR_DESIGNS, STORAGE_FORMATS, DatasetError, checksum
+from sb3_dora.encoders.base import import_encoder
 
 #: ``--device``'s help: where the trainings run.
 DEVICE_HELP = (
@@ -250,6 +251,17 @@ def _add_backend_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--ray-address", default=None, help="an existing Ray cluster's address (default: a local Ray)")
 
 
+def _add_encoder_argument(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--encoder",
+        action="append",
+        default=None,
+        metavar="MODULE:CLASS",
+        help="import a context encoder class of your own, which configs then name by its class name (repeatable; "
+        "configs and saved models never import a module themselves)",
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     """:return: the parser of the ``sb3-dora`` command."""
     parser = argparse.ArgumentParser(prog="sb3-dora", description="DORA offline meta-RL for non-stationary dynamics.")
@@ -319,6 +331,7 @@ def build_parser() -> argparse.ArgumentParser:
         )
         stage.add_argument("--device", default=None, help=DEVICE_HELP)
         stage.add_argument("--no-progress", action="store_true", help="no progress bars")
+        _add_encoder_argument(stage)
         if name != "report":
             stage.add_argument(
                 "--n-jobs",
@@ -372,6 +385,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--checkpoint-every-minutes", type=_positive_float, default=None, help="minutes between checkpoints"
     )
     experiment.add_argument("--no-progress", action="store_true", help="no progress bars")
+    _add_encoder_argument(experiment)
     _add_backend_arguments(experiment)
     experiment.set_defaults(func=_cmd_experiment)
     return parser
@@ -406,6 +420,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     """
     args = build_parser().parse_args(argv)
     try:
+        for spec in getattr(args, "encoder", None) or ():
+            import_encoder(spec)
         with _sigterm_as_ctrl_c():
             return args.func(args)
     except (DatasetError, ValueError) as error:

@@ -27,6 +27,7 @@ from tqdm.auto import tqdm
 
 from sb3_dora.allocator import retain_freed_memory
 from sb3_dora.checkpoint import Checkpointer
+from sb3_dora.trust import sb3_custom_objects
 
 SelfOffline = TypeVar("SelfOffline", bound="OfflineAlgorithm")
 
@@ -309,12 +310,18 @@ class OfflineAlgorithm(BaseAlgorithm):
         custom_objects: dict[str, Any] | None = None,
         print_system_info: bool = False,
         force_reset: bool = True,
+        trusted: bool = False,
         **kwargs: Any,
     ) -> SelfOffline:
         """Load a saved model or checkpoint (no dataset needed to predict).
 
-        As SB3's ``load``, this unpickles parts of the zip, which can run code: load only files you trust. A zip that
-        another algorithm saved is refused before anything is unpickled.
+        SB3's zip pickles some fields (the policy class, the spaces, the random states, a checkpoint's training
+        state), and unpickling can run code the file names. By default they are read by
+        :class:`sb3_dora.trust.RestrictedUnpickler`, which builds only the types these files hold and refuses any
+        other with :class:`~sb3_dora.trust.UntrustedFileError`; the models and checkpoints of this project, those
+        of earlier versions included, load so. ``trusted=True`` unpickles as SB3 does: only for a file you trust
+        whose fields hold other objects (a class defined inside a function, say). A zip that another algorithm
+        saved is refused before anything is read.
 
         :param path: the SB3 zip
         :param env: optional env (its spaces must match)
@@ -322,6 +329,8 @@ class OfflineAlgorithm(BaseAlgorithm):
         :param custom_objects: SB3's replacements of saved objects
         :param print_system_info: print the system the model was saved on
         :param force_reset: SB3's env reset flag
+        :param trusted: unpickle the zip's fields as SB3 does, whatever they name (default: only the types
+            this project's files hold)
         :param kwargs: attributes to replace; ``dataset=`` attaches the offline data (``set_dataset``; as rl-zoo3's
             ``--trained-agent`` passes its config)
         :return: the model
@@ -329,6 +338,8 @@ class OfflineAlgorithm(BaseAlgorithm):
         dataset = kwargs.pop("dataset", None)
         if isinstance(path, (str, os.PathLike)):
             _check_saved_algorithm(cls, Path(path))
+        if not trusted:
+            custom_objects = sb3_custom_objects(path, custom_objects)
         model = super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)
         if dataset is not None:
             model.set_dataset(dataset)

@@ -719,12 +719,14 @@ def _behaviour_policies(data: Path) -> dict[str, Any] | None:
     (None when the data holds fewer than two, e.g. data collected elsewhere)."""
     from stable_baselines3 import SAC
 
+    from sb3_dora.trust import load_sb3
+
     folders = sorted(p for p in data.glob("task_*") if (p / "sac_model.zip").is_file())
     if len(folders) < 2:
         return None
     policies = {}
     for folder in (folders[0], folders[-1]):
-        sac = SAC.load(folder / "sac_model.zip", device="cpu")
+        sac = load_sb3(SAC, folder / "sac_model.zip", device="cpu")
         policies[f"SAC {folder.name}"] = lambda obs, sac=sac: sac.predict(obs, deterministic=True)[0]
     return policies
 

@@ -48,6 +48,22 @@ def test_distance_metric_loss_by_hand() -> None:
     th.testing.assert_close(loss, th.tensor(expected_pos + expected_neg))
 
 
+def test_a_tight_cluster_far_from_zero_keeps_its_distances_in_bfloat16() -> None:
+    # Four tasks of eight embeddings each, 0.01 apart around centres of norm ~10: |a|^2 + |b|^2 - 2 a.b cancels
+    # in bfloat16 (its 8 bits of mantissa hold |a|^2 ~ 100 to within 0.4). The loss under bfloat16 autocast, on
+    # the same bfloat16 embeddings, must equal the float32 loss of those embeddings.
+    generator = th.Generator().manual_seed(0)
+    centres = 10.0 * th.randn(4, 1, 6, generator=generator)
+    e = (centres + 0.01 * th.randn(4, 8, 6, generator=generator)).reshape(32, 6).to(th.bfloat16)
+    tasks = th.arange(4).repeat_interleave(8)
+    reference = distance_metric_loss(e.float(), tasks)
+    with th.autocast("cpu", dtype=th.bfloat16):
+        mixed = distance_metric_loss(e, tasks)
+    for got, want in zip(mixed, reference, strict=True):
+        assert got.dtype == th.float32
+        th.testing.assert_close(got, want, rtol=1e-6, atol=0.0)
+
+
 def test_invalid_embeddings_take_no_part_in_any_pair() -> None:
     # The hand-worked batch above with two invalid rows inserted (windows without a transition): the same loss.
     e = th.tensor([[0.0, 0.0], [5.0, 5.0], [1.0, 0.0], [0.0, 2.0], [-3.0, 1.0]])

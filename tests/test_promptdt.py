@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch as th
-from conftest import ACT_SPACE, OBS_SPACE
+from conftest import ACT_SPACE, OBS_SPACE, synthetic_task
 
 from sb3_dora import PromptDT
 from sb3_dora.data import MultiTaskDataset
@@ -73,8 +73,20 @@ def test_the_best_episodes_are_prompts_and_left_out_of_training() -> None:
     first = slice(0, 10)
     assert np.allclose(episodes.returns_to_go[first], np.cumsum(data.rewards[first][::-1])[::-1], atol=1e-5)
     assert episodes.timestep[:12].tolist() == [*range(10), 0, 1]
-    with pytest.raises(ValueError, match=r"Task 0 has 8 episode\(s\): Prompt-DT takes its 8 best"):
+    with pytest.raises(ValueError, match=r"Task 0 has 8 finished episode\(s\) of 8: Prompt-DT takes its 8 best"):
         _Episodes(data, n_prompt=8)
+
+
+def test_a_tasks_unfinished_last_episode_is_never_a_prompt() -> None:
+    # Reward 1 a step: returns are lengths. The last episode (9 steps) is cut off by the end of the data: its
+    # return is the largest, and not an episode's. The prompts are the two best finished ones (4 and 3 steps).
+    data = MultiTaskDataset([synthetic_task(0, [2, 3, 4, 9], [True, True, True, False])], history_len=3)
+    episodes = _Episodes(data, n_prompt=2)
+    assert episodes.length[episodes.prompt[0]].tolist() == [4, 3]
+    assert sorted(episodes.length[episodes.train[0]].tolist()) == [2, 9]  # it still trains
+    assert episodes.best_return == 4.0
+    with pytest.raises(ValueError, match=r"Task 0 has 3 finished episode\(s\) of 4: .* its 4 best finished"):
+        _Episodes(data, n_prompt=4)
 
 
 def test_prompt_dt_overfits_two_tasks_and_predicts_the_same_after_load(tmp_path: Path) -> None:
@@ -147,6 +159,7 @@ def test_prompt_dt_trains_in_bfloat16_and_saves_float32(tmp_path: Path) -> None:
     model._accumulate = lambda step_logs: logs.append(step_logs)
     model.learn(5)
     assert len(logs) == 5 and all(np.isfinite(float(v)) for step in logs for v in step.values())
+    del model._accumulate  # the test's own function: a saved lambda would be refused by the loader
     model.save(tmp_path / "m.zip")
     loaded = PromptDT.load(tmp_path / "m.zip")
     assert {p.dtype for p in loaded.policy.parameters()} == {th.float32}

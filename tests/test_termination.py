@@ -35,3 +35,10 @@ def test_termination_matches_the_env(env_id: str) -> None:
 def test_an_env_without_termination_function_is_named() -> None:
     with pytest.raises(ValueError, match=r"No termination function for 'Ant-v5'.*HalfCheetah-v5, Hopper-v5"):
         termination_fn("Ant-v5")
+
+
+def test_a_half_cheetah_model_rollout_ends_where_its_state_leaves_the_box() -> None:
+    # OfflineRL-Kit's guard: done where any |entry| >= 100 (the env itself never terminates).
+    obs = th.zeros(4, 17)
+    obs[1, 3], obs[2, 16], obs[3, 0] = 99.9, -100.0, 100.0
+    assert termination_fn("DoraCheetahGravity-v0")(obs).tolist() == [False, False, True, True]

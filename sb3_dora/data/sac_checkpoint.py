@@ -39,11 +39,13 @@ import numpy as np
 import torch
 from gymnasium.utils import EzPickle
 from stable_baselines3 import SAC
+from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_dora.checkpoint import Checkpointer, previous_path
 from sb3_dora.data.storage import DatasetError, describe_differences, task_dir_name
+from sb3_dora.trust import load_sb3, restricted_loads
 
 #: The folder of a dataset folder that holds its unfinished tasks' checkpoints.
 CHECKPOINT_DIR = "checkpoints"
@@ -127,18 +129,32 @@ def save_task_state(model: SAC, path: str | os.PathLike, settings: dict[str, Any
         archive.writestr("random.pkl", pickle.dumps(_random_states(model), protocol=pickle.HIGHEST_PROTOCOL))
 
 
-def load_task_state(path: str | os.PathLike, device: str = "auto") -> SAC:
+def load_task_state(path: str | os.PathLike, device: str = "auto", trusted: bool = False) -> SAC:
     """Read a collection task's state back: SAC with its replay buffer and env, and the random states as they were.
+
+    Every pickle of the checkpoint (SAC's pickled fields, the replay buffer, the env, the random states) is read
+    by :class:`sb3_dora.trust.RestrictedUnpickler` unless ``trusted``.
 
     :param path: a zip from :func:`save_task_state`
     :param device: the torch device of the model (``"auto"``, SAC's default: a GPU when there is one)
+    :param trusted: unpickle as SB3 and pickle do, whatever the file names
     :return: the model, ready for ``learn(..., reset_num_timesteps=False)``
+    :raises UntrustedFileError: if a pickle names anything outside the allowed types (and not ``trusted``)
     """
+
+    def loads(name: str) -> Any:
+        data = archive.read(name)
+        return pickle.loads(data) if trusted else restricted_loads(data, f"{path} ({name})")
+
     with zipfile.ZipFile(path) as archive:
-        env = pickle.loads(archive.read("env.pkl"))
-        model = SAC.load(io.BytesIO(archive.read("model.zip")), device=device)
-        model.load_replay_buffer(io.BytesIO(archive.read("replay_buffer.pkl")))
-        states = pickle.loads(archive.read("random.pkl"))
+        env = loads("env.pkl")
+        model = load_sb3(SAC, io.BytesIO(archive.read("model.zip")), trusted=trusted, device=device)
+        buffer = loads("replay_buffer.pkl")
+        states = loads("random.pkl")
+    if not isinstance(buffer, ReplayBuffer):
+        raise DatasetError(f"{path} is damaged: its replay_buffer.pkl holds a {type(buffer).__name__}.")
+    model.replay_buffer = buffer  # what SAC's load_replay_buffer does, for SB3's ReplayBuffer
+    model.replay_buffer.device = model.device
     model.set_env(env, force_reset=False)  # keeps the last observation: the env goes on from its state
     _set_random_states(model, states)  # after load, which reseeded them
     return model

@@ -229,7 +229,8 @@ class DoraPolicy(BasePolicy):
     :param activation_fn: activation of the actor and the critics
     :param n_critics: number of Q-networks (the minimum is used)
     :param context_encoder_class: a :class:`~sb3_dora.encoders.ContextEncoder` subclass, or its name
-        (``"EscpEncoder"``, or a dotted path) as YAML configs write it
+        (``"EscpEncoder"``) as YAML configs write it: the name of a class defined in the process
+        (:func:`~sb3_dora.encoders.base.resolve_encoder_class`; nothing is imported from a name)
     :param context_encoder_kwargs: its keyword arguments besides the spaces, ``history_len`` and ``latent_dim``
     :param log_std_min: lower bound of the actor's log standard deviation (default -20 as SB3's SAC;
         OfflineRL-Kit, which the DORA authors ran: -5)

@@ -48,6 +48,12 @@ class ContextEncoder(nn.Module, ABC):
     #: False for an encoder that is not trained (the encoder stage then runs no step).
     trainable: ClassVar[bool] = True
 
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        # Every encoder class defined in this process is known by name: configs name it, and a model that holds
+        # it loads without unpickling anything else (sb3_dora.trust).
+        super().__init_subclass__(**kwargs)
+        _REGISTRY[(cls.__module__, cls.__qualname__)] = cls
+
     def setup_data(
         self,
         dataset: MultiTaskDataset,
@@ -152,26 +158,81 @@ def masked_mean(values: th.Tensor, mask: th.Tensor) -> th.Tensor:
     return (values * weights).sum(1) / weights.sum(1).clamp(min=1.0)
 
 
+#: Every ContextEncoder subclass defined in this process, by (module, qualified name).
+_REGISTRY: dict[tuple[str, str], type[ContextEncoder]] = {}
+
+
+def registered_encoder(module: str, name: str) -> type[ContextEncoder] | None:
+    """:return: the encoder class of that module and qualified name, if one has been defined in this process."""
+    return _REGISTRY.get((module, name))
+
+
+#: The environment variable through which ``--encoder`` reaches the processes of a run's jobs (they inherit it).
+ENCODERS_VARIABLE = "SB3_DORA_ENCODERS"
+
+
+def import_encoder(spec: str) -> type[ContextEncoder]:
+    """Import an encoder class the user names explicitly (a command line's ``--encoder module:Class``), so that
+    configs can then name it by its class name. The spec is added to :data:`ENCODERS_VARIABLE`, so that the
+    processes the run starts import it too.
+
+    :param spec: ``"package.module:Class"``
+    :return: the class
+    :raises ValueError: if ``spec`` is not of that form or names no ContextEncoder subclass
+    """
+    import importlib
+    import os
+
+    module_name, _, class_name = spec.partition(":")
+    if not module_name or not class_name:
+        raise ValueError(f"--encoder takes module:Class (e.g. my_package.encoders:MyEncoder), got {spec!r}.")
+    try:
+        found = getattr(importlib.import_module(module_name), class_name)
+    except (ImportError, AttributeError) as error:
+        raise ValueError(f"--encoder {spec}: {error}; give an importable module:Class.") from None
+    if not (isinstance(found, type) and issubclass(found, ContextEncoder)):
+        raise ValueError(f"--encoder {spec} is not a subclass of sb3_dora.encoders.ContextEncoder.")
+    given = [s for s in os.environ.get(ENCODERS_VARIABLE, "").split(",") if s]
+    if spec not in given:
+        os.environ[ENCODERS_VARIABLE] = ",".join([*given, spec])
+    return found
+
+
+def _named(spec: str) -> set[type[ContextEncoder]]:
+    return {cls for (module, qualname), cls in _REGISTRY.items() if spec in (qualname, f"{module}.{qualname}")}
+
+
 def resolve_encoder_class(spec: str | type[ContextEncoder]) -> type[ContextEncoder]:
     """A context encoder class from itself or its name, as configs write it.
 
-    :param spec: a class, a name exported by :mod:`sb3_dora.encoders` (``"EscpEncoder"``), or a dotted path
-        (``"my_package.encoders.MyEncoder"``)
+    A name is looked up among the encoder classes defined in this process (this package's, and those of modules
+    the caller's code or ``--encoder module:Class`` imported); nothing is imported from a name, so that a config
+    or a saved model cannot make the process import a module.
+
+    :param spec: a class, or the name of a defined one (``"EscpEncoder"``, ``"MyEncoder"``)
     :return: the class
-    :raises TypeError: if it is not a :class:`ContextEncoder` subclass; ValueError if the name cannot be found
+    :raises TypeError: if it is not a :class:`ContextEncoder` subclass; ValueError if the name is not known or
+        names two classes
     """
     if isinstance(spec, str):
-        import importlib
+        import os
 
-        module_name, _, class_name = spec.rpartition(".")
-        try:
-            module = importlib.import_module(module_name or "sb3_dora.encoders")
-            spec = getattr(module, class_name)
-        except (ImportError, AttributeError) as error:
+        import sb3_dora.encoders  # noqa: F401  (this package's encoders are defined)
+
+        found = _named(spec)
+        if not found:  # a job's process: the encoders its command line named
+            for given in filter(None, os.environ.get(ENCODERS_VARIABLE, "").split(",")):
+                import_encoder(given)
+            found = _named(spec)
+        if len(found) != 1:
+            known = sorted({qualname for _, qualname in _REGISTRY if "<locals>" not in qualname})
+            problem = "is not a defined encoder class" if not found else "names several encoder classes"
             raise ValueError(
-                f"Unknown context encoder {spec!r}: give a class of sb3_dora.encoders (e.g. 'EscpEncoder') or a "
-                "dotted path 'package.module.Class' that can be imported."
-            ) from error
+                f"Context encoder {spec!r} {problem} (known: {', '.join(known)}). A class of your own must be "
+                "imported before it is named: pass it as a class, import its module in your code, or give "
+                "`--encoder package.module:Class` on the command line; configs and saved models never import one."
+            )
+        spec = found.pop()
     if not (isinstance(spec, type) and issubclass(spec, ContextEncoder)):
         raise TypeError(
             f"context_encoder_class must be a subclass of sb3_dora.encoders.ContextEncoder, got {spec!r}: subclass "

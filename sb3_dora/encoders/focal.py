@@ -66,10 +66,10 @@ def distance_metric_loss(
         the valid embeddings alone, without selecting them (an operation whose size depends on the data)
     :return: the loss, and its positive and negative parts
     """
-    sq_norms = embeddings.square().sum(-1)
-    # ||e_i - e_j||^2 without a square root, whose gradient is undefined at the diagonal's zero distances
-    d2 = (sq_norms.unsqueeze(0) + sq_norms.unsqueeze(1) - 2 * embeddings @ embeddings.T).clamp(min=0.0)
-    d2 = d2 / embeddings.shape[-1]
+    # ||e_i - e_j||^2 from the differences, in float32: the expansion |e_i|^2 + |e_j|^2 - 2 e_i.e_j cancels for a
+    # tight cluster far from 0 under bfloat16. No square root here: its gradient is undefined at the diagonal's 0.
+    e = embeddings.float()
+    d2 = (e.unsqueeze(0) - e.unsqueeze(1)).square().sum(-1) / e.shape[-1]
     upper = th.ones_like(d2, dtype=th.bool).triu(diagonal=1)
     if valid is not None:
         upper = upper & valid.unsqueeze(0) & valid.unsqueeze(1)

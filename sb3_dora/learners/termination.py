@@ -4,7 +4,8 @@ Each reproduces its Gymnasium v5 env's ``terminated`` with the default options, 
 returns after the step (positions first, without the x position; velocities clipped to [-10, 10] where v5 clips
 them):
 
-- ``HalfCheetah-v5`` never terminates;
+- ``HalfCheetah-v5`` never terminates; a model rollout ends all the same where any entry of the observation
+  leaves ``(-100, 100)``, as OfflineRL-Kit's (a state so far out is the model diverging, not the env);
 - ``Hopper-v5``: unhealthy when ``z = obs[0] <= 0.7``, ``|angle = obs[1]| >= 0.2``, or any of ``obs[1:]`` leaves
   ``(-100, 100)``;
 - ``Walker2d-v5``: unhealthy when ``z = obs[0]`` leaves ``(0.8, 2.0)`` or ``angle = obs[1]`` leaves ``(-1, 1)``;
@@ -26,9 +27,12 @@ import nonstationary_envs
 TerminationFn = Callable[[th.Tensor], th.Tensor]
 
 
-def never(next_obs: th.Tensor) -> th.Tensor:
-    """HalfCheetah: :return: all False."""
-    return th.zeros(next_obs.shape[0], dtype=th.bool, device=next_obs.device)
+def half_cheetah(next_obs: th.Tensor) -> th.Tensor:
+    """HalfCheetah (the env never terminates): OfflineRL-Kit's guard of model rollouts, any ``|obs| >= 100``.
+
+    :return: ``(B,)`` bool
+    """
+    return ~((next_obs > -100.0) & (next_obs < 100.0)).all(dim=-1)
 
 
 def hopper(next_obs: th.Tensor) -> th.Tensor:
@@ -54,7 +58,7 @@ def inverted_double_pendulum(next_obs: th.Tensor) -> th.Tensor:
 
 #: base env id -> its termination function
 TERMINATION_FNS: dict[str, TerminationFn] = {
-    "HalfCheetah-v5": never,
+    "HalfCheetah-v5": half_cheetah,
     "Hopper-v5": hopper,
     "Walker2d-v5": walker,
     "InvertedDoublePendulum-v5": inverted_double_pendulum,

@@ -65,18 +65,23 @@ class _Episodes:
         episode_of = np.searchsorted(starts, np.arange(len(data)), side="right") - 1
         self.returns_to_go = (suffix[:-1] - suffix[ends[episode_of]]).astype(np.float32)
         self.timestep = (np.arange(len(data)) - data.episode_start).astype(np.int64)
+        # A task's last episode may be cut off by the end of its data: its return is not an episode's, so it is
+        # never ranked among the prompts nor sets the best return (it still trains, as every transition does).
+        finished = np.logical_or(data.terminated, data.truncated)[ends - 1]
         self.prompt, self.train = [], []
         for k in range(data.n_tasks):
             episodes = np.flatnonzero(self.task == k)
-            if len(episodes) <= n_prompt:
+            ranked = episodes[finished[episodes]]
+            if len(ranked) < n_prompt or len(episodes) <= n_prompt:
                 raise ValueError(
-                    f"Task {data.task_indices[k]} has {len(episodes)} episode(s): Prompt-DT takes its "
-                    f"{n_prompt} best as prompts and trains on the others; collect more transitions per task."
+                    f"Task {data.task_indices[k]} has {len(ranked)} finished episode(s) of {len(episodes)}: "
+                    f"Prompt-DT takes its {n_prompt} best finished ones as prompts and trains on the others; "
+                    "collect more transitions per task."
                 )
-            best = episodes[np.argsort(-returns[episodes], kind="stable")[:n_prompt]]
+            best = ranked[np.argsort(-returns[ranked], kind="stable")[:n_prompt]]
             self.prompt.append(best)
             self.train.append(np.setdiff1d(episodes, best))
-        self.best_return = float(returns.max())
+        self.best_return = float(returns[finished].max())
 
     def segments(self, episodes: np.ndarray, ends: np.ndarray, length: int) -> tuple[np.ndarray, np.ndarray]:
         """:return: transition indices ``(B, length)`` of the ``length`` steps ending at each episode's step
