@@ -50,6 +50,26 @@ def check_name(name: object, what: str, where: str | os.PathLike) -> str:
     return name
 
 
+def path_inside(out: str | os.PathLike, *parts: str) -> Path:
+    """``out / parts``, refused unless it lies inside ``out`` once resolved: every path a run writes is made here,
+    so that no name from a config (``..``, an absolute path) and no symbolic link in the run folder takes a write
+    outside it.
+
+    :param out: the run folder
+    :param parts: the path's parts below it
+    :return: the path (as given, not resolved)
+    :raises ValueError: naming the path and where it leads, if that is outside ``out``
+    """
+    path = Path(out).joinpath(*parts)
+    base, resolved = Path(out).resolve(), path.resolve()
+    if not resolved.is_relative_to(base):
+        raise ValueError(
+            f"{path} leads to {resolved}, outside the run folder {base} (through '..', an absolute name or a "
+            "symbolic link): a run writes only inside its folder; rename the entry or remove the link."
+        )
+    return path
+
+
 def read_yaml_mapping(path: str | os.PathLike, what: str = "config") -> dict[str, Any]:
     """Read a YAML file that must hold a mapping (an empty file is an empty one).
 

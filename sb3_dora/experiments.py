@@ -30,7 +30,7 @@ import pandas as pd
 
 from sb3_dora import pipeline
 from sb3_dora.backends import DEFAULT_THREADS, make_backend
-from sb3_dora.config import check_name, default_config_path, read_yaml_mapping
+from sb3_dora.config import check_name, default_config_path, path_inside, read_yaml_mapping
 
 #: Keys of an experiment in ``experiments.yml``.
 EXPERIMENT_KEYS = {"title", "source", "claim", "protocols", "variants", "requires", "figure", "paper"}
@@ -207,6 +207,8 @@ def resolve_experiment(
         entries_of.setdefault(variant, entries)
         trained[trained_as[variant]] = entries_of[trained_as[variant]]
     settings["methods"] = trained
+    for variant in trained:
+        pipeline.check_method_arguments(settings, variant, f"Experiment {name!r}, variant {variant!r}")
     return settings, trained_as, spec
 
 
@@ -269,11 +271,11 @@ def _figure(out: Path, name: str, spec: dict[str, Any], table: pd.DataFrame, env
     if kind == "latent":  # the run report's Fig. 3 of each variant (its first seed)
         lines = []
         for variant, method in trained_as.items():
-            path = out / "figures" / f"fig3_latent_scatter_{method}.png"
+            path = path_inside(out, "figures", f"fig3_latent_scatter_{method}.png")
             if path.is_file():
                 lines += [f"![{variant}: z of IID test windows](figures/{path.name})", ""]
         return lines
-    path = out / "figures" / f"{name}.png"
+    path = path_inside(out, "figures", f"{name}.png")
     title = f"{env_id}: {spec.get('title', name)}"
     if kind == "curve":
         x = figure.get("x") or {}
@@ -351,14 +353,14 @@ def experiment_report(out: Path, name: str, settings: dict[str, Any], trained_as
     """
     results = pd.read_csv(out / "results.csv")
     table = experiment_table(results, spec, trained_as, settings["env_id"])
-    pipeline._write_csv(table.assign(experiment=name), out / f"{name}.csv")
+    pipeline._write_csv(table.assign(experiment=name), path_inside(out, f"{name}.csv"))
     diagnostics_file = out / "diagnostics.json"
     diagnostics = json.loads(diagnostics_file.read_text()) if diagnostics_file.is_file() else {}
     figure_lines = _figure(out, name, spec, table, settings["env_id"])
     methods = list(dict.fromkeys(trained_as.values()))
     figure_lines += pipeline.curves_section(out, settings, settings["seeds"], methods, name=f"{name}_curves")
     markdown = experiment_markdown(name, spec, table, settings, diagnostics, figure_lines)
-    return pipeline._write_atomic(out / f"{name}.md", markdown)
+    return pipeline._write_atomic(path_inside(out, f"{name}.md"), markdown)
 
 
 def run_experiment(

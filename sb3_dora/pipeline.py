@@ -48,7 +48,7 @@ from tqdm.auto import tqdm
 from sb3_dora.atomic import written_atomically
 from sb3_dora.backends import DEFAULT_THREADS, Backend, Job, Notify, SerialBackend, make_backend
 from sb3_dora.checkpoint import CHECKPOINT_EVERY_MINUTES, CHECKPOINT_EVERY_STEPS
-from sb3_dora.config import check_name, default_config_path, load_hyperparams, read_yaml_mapping
+from sb3_dora.config import check_name, default_config_path, load_hyperparams, path_inside, read_yaml_mapping
 from sb3_dora.data.storage import BEHAVIOUR_DESIGNS
 
 RUN_FILE = "run.json"
@@ -294,7 +294,7 @@ def resolve_settings(
             f"{', '.join(BEHAVIOUR_DESIGNS)}."
         )
     curve = _curve_settings(preset, chosen.get("curve"))
-    evaluate = {"protocols": ["iid", "ood", "ns50"], "n_episodes": 1, **(chosen.get("evaluate") or {})}
+    evaluate = _evaluate_settings(preset, chosen.get("evaluate"))
     seeds = [int(s) for s in (seeds if seeds is not None else chosen.get("seeds", [0]))]
     if not seeds:
         raise ValueError("Give at least one seed.")
@@ -323,7 +323,52 @@ def resolve_settings(
     }
     if curve is not None:  # only then: the run folders of presets without curves keep their identity
         settings["curve"] = curve
+    for method in resolved:
+        check_method_arguments(settings, method, f"Preset {preset!r}, method {method!r}")
     return settings
+
+
+def _evaluate_settings(preset: str, evaluate: dict[str, Any] | None) -> dict[str, Any]:
+    """A preset's ``evaluate:`` with its defaults, its keys and protocols checked."""
+    from sb3_dora.evaluation import PROTOCOLS
+
+    evaluate = {"protocols": ["iid", "ood", "ns50"], "n_episodes": 1, **(evaluate or {})}
+    unknown = sorted(set(evaluate) - {"protocols", "n_episodes", "max_episode_steps"})
+    if unknown:
+        raise ValueError(
+            f"Preset {preset!r}: unknown evaluate keys {unknown}; use protocols, n_episodes, max_episode_steps."
+        )
+    protocols = evaluate["protocols"]
+    if not isinstance(protocols, list) or not protocols or any(p not in PROTOCOLS for p in protocols):
+        raise ValueError(
+            f"Preset {preset!r}: evaluate protocols must be a list of {', '.join(PROTOCOLS)}, got {protocols!r}."
+        )
+    for key in ("n_episodes", "max_episode_steps"):
+        n = evaluate.get(key)
+        if (n is not None or key == "n_episodes") and (isinstance(n, bool) or not isinstance(n, int) or n < 1):
+            raise ValueError(f"Preset {preset!r}: evaluate {key} must be a positive integer, got {n!r}.")
+    return evaluate
+
+
+def check_method_arguments(settings: dict[str, Any], method: str, where: str) -> None:
+    """Refuse, before any work, an entry that is not an argument of the method's algorithm (a typo in a config
+    would otherwise surface as a TypeError once its training starts, or never, for an entry popped on the way).
+
+    :raises ValueError: naming the entries, the closest known names and the algorithm
+    """
+    import difflib
+    import inspect
+
+    algorithm = method_algorithm(settings, method)
+    known = set(inspect.signature(algorithm.__init__).parameters) - {"self", "dataset", "env"} | {"n_timesteps"}
+    unknown = sorted(set(method_settings(settings, method)) - known)
+    if unknown:
+        hints = [f"{k} (did you mean {', '.join(difflib.get_close_matches(k, known, n=2))}?)" for k in unknown]
+        raise ValueError(
+            f"{where}: {', '.join(h.replace(' (did you mean ?)', '') for h in hints)} "
+            f"{'is not an argument' if len(unknown) == 1 else 'are not arguments'} of {algorithm.__name__}; see "
+            f"help({algorithm.__name__}) for its arguments."
+        )
 
 
 #: Keys of a preset's ``curve:`` and their defaults (``eval_every_steps`` has none).
@@ -465,22 +510,22 @@ def collect_stage(
 
 def model_path(out: Path, method: str, seed: int) -> Path:
     """:return: where the run keeps the model of one method and seed."""
-    return out / "models" / method / f"seed_{seed}.zip"
+    return path_inside(out, "models", method, f"seed_{seed}.zip")
 
 
 def log_path(out: Path, method: str, seed: int) -> Path:
     """:return: the folder of one training's logs (``progress.csv``, TensorBoard events when installed)."""
-    return out / "logs" / method / f"seed_{seed}"
+    return path_inside(out, "logs", method, f"seed_{seed}")
 
 
 def curve_path(out: Path, method: str, seed: int) -> Path:
     """:return: where the run keeps the learning curve of one method and seed (when its settings ask for one)."""
-    return out / "curves" / method / f"seed_{seed}.csv"
+    return path_inside(out, "curves", method, f"seed_{seed}.csv")
 
 
 def checkpoint_path(out: Path, method: str, seed: int) -> Path:
     """:return: where an unfinished training of one method and seed keeps its checkpoint (and ``.prev``)."""
-    return out / "models" / method / f"seed_{seed}.checkpoint.zip"
+    return path_inside(out, "models", method, f"seed_{seed}.checkpoint.zip")
 
 
 def train_stage(
@@ -565,8 +610,9 @@ def _curve_callback(out: Path, settings: dict[str, Any], method: str, seed: int)
 
 def eval_paths(out: Path, method: str, seed: int) -> tuple[Path, Path]:
     """:return: the episodes CSV and the trace CSV of one method's and seed's evaluation."""
-    folder = out / "eval" / method
-    return folder / f"seed_{seed}_episodes.csv", folder / f"seed_{seed}_trace.csv"
+    return path_inside(out, "eval", method, f"seed_{seed}_episodes.csv"), path_inside(
+        out, "eval", method, f"seed_{seed}_trace.csv"
+    )
 
 
 def evaluate_stage(
@@ -850,12 +896,14 @@ def report_stage(
             if seed != seeds[0] or not has_z:  # the figures show the first seed, as the paper's show one run
                 continue
             scatter = plotting.latent_scatter_points(trace, "iid", seed=seed)
-            _write_csv(scatter, figures / f"fig3_latent_scatter_{method}.csv")
+            _write_csv(scatter, path_inside(figures, f"fig3_latent_scatter_{method}.csv"))
             title = f"{env_id}, {method}: IID test windows" + (" (t-SNE)" if model.latent_dim > 2 else "")
-            plotting.plot_latent_scatter(scatter, figures / f"fig3_latent_scatter_{method}.png", title)
+            plotting.plot_latent_scatter(scatter, path_inside(figures, f"fig3_latent_scatter_{method}.png"), title)
             if points is not None:
-                _write_csv(points, figures / f"fig5_debias_{method}.csv")
-                plotting.plot_debias(points, figures / f"fig5_debias_{method}.png", f"{env_id}, {method}: debias check")
+                _write_csv(points, path_inside(figures, f"fig5_debias_{method}.csv"))
+                plotting.plot_debias(
+                    points, path_inside(figures, f"fig5_debias_{method}.png"), f"{env_id}, {method}: debias check"
+                )
     _tracking_figure({m: traces[m, seeds[0]] for m in methods}, figures, env_id)
     _write_atomic(out / "diagnostics.json", json.dumps(diagnostics, indent=2))
     markdown = _report_markdown(settings, seeds, methods, results, table, diagnostics, figures, policies is not None)
@@ -930,9 +978,9 @@ def curves_section(
         return []
     intervals = curve_intervals(curves)
     figures = out / "figures"
-    _write_csv(intervals, figures / f"{name}.csv")
+    _write_csv(intervals, path_inside(figures, f"{name}.csv"))
     title = f"{settings['env_id']} ({settings['collect'].get('design', BEHAVIOUR_DESIGNS[0])} behaviour data)"
-    plotting.plot_learning_curves(intervals, figures / f"{name}.png", title)
+    plotting.plot_learning_curves(intervals, path_inside(figures, f"{name}.png"), title)
     spec = settings.get("curve") or {}
     lines = [
         "## Learning curves",

@@ -112,6 +112,29 @@ def test_bad_presets_are_named(tiny_config: Path) -> None:
     assert shared["collect"]["design"] == "shared" and shared["curve"]["eval_every_steps"] == 2000
 
 
+@pytest.mark.parametrize(
+    ("replace", "typo", "message"),
+    [
+        ("encoder_steps: 40", "encoder_stepz: 40", r"method 'dora': encoder_stepz \(did you mean encoder_steps"),
+        ("n_episodes: 1", "n_episode: 1", r"Preset 'tiny': unknown evaluate keys \['n_episode'\]; use protocols"),
+        ("[iid, ns10]", "[iid, ns5]", r"Preset 'tiny': evaluate protocols must be a list of iid, .*\['iid', 'ns5'\]"),
+    ],
+    ids=["dora-argument", "evaluate-key", "protocol"],
+)
+def test_a_typo_in_a_preset_is_named_before_any_work(
+    replace: str, typo: str, message: str, tiny_config: Path, tmp_path: Path
+) -> None:
+    config = tmp_path / "typo.yml"
+    text = tiny_config.read_text()
+    assert text.count(replace) == 1
+    config.write_text(text.replace(replace, typo))
+    out = tmp_path / "run"
+    assert main(["run", "--preset", "tiny", "--config", str(config), "--out", str(out), "--no-progress"]) == 1
+    with pytest.raises(ValueError, match=message):
+        pipeline.resolve_settings(None, "tiny", config=config)
+    assert not out.exists()  # refused before anything was written
+
+
 def test_report_without_behaviour_models_skips_the_debias_study(finished_run: Path, tmp_path: Path) -> None:
     run = tmp_path / "copy"
     shutil.copytree(finished_run, run)
