@@ -67,10 +67,24 @@ def _positive_float(text: str) -> float:
 
 
 def _int_list(text: str) -> list[int]:
+    """Seeds or task indices: comma-separated integers, at least one, none negative."""
     try:
-        return [int(part) for part in text.split(",") if part.strip()]
+        values = [int(part) for part in text.split(",") if part.strip()]
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated integers such as 0,1,2; got {text!r}") from None
+        values = []
+    if not values or min(values) < 0:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers >= 0 such as 0,1,2; got {text!r}")
+    return values
+
+
+def _seed(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = -1
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0; got {text!r}")
+    return value
 
 
 def _backend(args: argparse.Namespace):
@@ -274,7 +288,7 @@ def build_parser() -> argparse.ArgumentParser:
     collect.add_argument("--tasks", type=_int_list, default=None, help="train task indices, e.g. 0,1,2 (default all)")
     collect.add_argument("--transitions", type=int, default=None, help="transitions per task (default: the config's)")
     collect.add_argument("--n-jobs", type=int, default=1, help="tasks collected at once (local processes or Ray)")
-    collect.add_argument("--seed", type=int, default=0)
+    collect.add_argument("--seed", type=_seed, default=0)
     collect.add_argument("--storage", choices=STORAGE_FORMATS, default="minari")
     collect.add_argument(
         "--design",

@@ -288,6 +288,13 @@ def resolve_settings(
     unknown = sorted(set(collect) - {"tasks", "transitions", "sac", "design"})
     if unknown:
         raise ValueError(f"Preset {preset!r}: unknown collect keys {unknown}; use tasks, transitions, sac, design.")
+    if collect.get("sac") is not None:  # SAC's keys, checked before the run folder is made
+        from sb3_dora.data.collect import sac_hyperparams
+
+        try:
+            sac_hyperparams(merge(load_hyperparams(env_id, default_config_path("sac")), collect["sac"]))
+        except ValueError as error:
+            raise ValueError(f"Preset {preset!r}: collect: sac: {error}") from None
     if collect.get("design", BEHAVIOUR_DESIGNS[0]) not in BEHAVIOUR_DESIGNS:
         raise ValueError(
             f"Preset {preset!r}: unknown behaviour design {collect['design']!r}; use one of "
@@ -295,9 +302,9 @@ def resolve_settings(
         )
     curve = _curve_settings(preset, chosen.get("curve"))
     evaluate = _evaluate_settings(preset, chosen.get("evaluate"))
-    seeds = [int(s) for s in (seeds if seeds is not None else chosen.get("seeds", [0]))]
-    if not seeds:
-        raise ValueError("Give at least one seed.")
+    seeds = list(seeds if seeds is not None else chosen.get("seeds", [0]))
+    if not seeds or any(isinstance(s, bool) or not isinstance(s, int) or s < 0 for s in seeds):
+        raise ValueError(f"Preset {preset!r}: seeds must be a non-empty list of integers >= 0, got {seeds!r}.")
     registry = load_methods(config_path)
     if methods is not None:
         preset_methods = chosen.get("methods")

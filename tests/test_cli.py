@@ -42,10 +42,27 @@ def test_inspect_fails_with_a_clear_message(
     assert "sb3-dora inspect: error:" in err and "task_01" in err and "truncated or damaged" in err
 
 
-def test_collect_rejects_bad_task_lists(capsys: pytest.CaptureFixture[str]) -> None:
+@pytest.mark.parametrize(
+    "command",
+    [
+        ["collect", "--env", "DoraPendulumGravity-v0", "--out", "x", "--tasks", "a,b"],
+        ["collect", "--env", "DoraPendulumGravity-v0", "--out", "x", "--tasks", "1,-3"],
+        ["run", "--out", "x", "--seeds", "-1"],
+        ["experiment", "no-debias", "--out", "x", "--seeds", ","],
+    ],
+    ids=["not-integers", "negative-task", "negative-seed", "empty"],
+)
+def test_bad_task_and_seed_lists_are_refused(
+    command: list[str], tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    monkeypatch.chdir(tmp_path)
     with pytest.raises(SystemExit):
-        main(["collect", "--env", "DoraPendulumGravity-v0", "--out", "x", "--tasks", "a,b"])
-    assert "expected comma-separated integers such as 0,1,2" in capsys.readouterr().err
+        main(command)
+    assert "expected comma-separated integers >= 0 such as 0,1,2" in capsys.readouterr().err
+    assert not list(tmp_path.iterdir())
+    with pytest.raises(SystemExit):
+        main(["collect", "--env", "DoraPendulumGravity-v0", "--out", "x", "--seed", "-1"])
+    assert "argument --seed: expected an integer >= 0; got '-1'" in capsys.readouterr().err
 
 
 def test_version_names_the_package_and_its_main_dependencies(capsys: pytest.CaptureFixture[str]) -> None:

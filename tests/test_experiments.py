@@ -159,6 +159,12 @@ def test_bad_experiments_are_refused_with_the_fix(tiny_config: Path, tiny_experi
     bad.write_text("experiments:\n  x:\n    protocols: [ns7]\n    variants: [dora]\n")
     with pytest.raises(ValueError, match=r"protocols \['ns7'\]"):
         experiments.resolve_experiment("x", experiments=bad)
+    bad.write_text(
+        "variants:\n  v: {method: dora, settings: {betta: 0.5}}\nexperiments:\n  x:\n    protocols: [iid]\n"
+        "    variants: [v]\n"
+    )
+    with pytest.raises(ValueError, match=r"Experiment 'x', variant 'v': betta \(did you mean beta.*of DORA"):
+        experiments.resolve_experiment("x", preset="tiny", config=tiny_config, experiments=bad)
     assert main(["experiment", "--out", str(tmp_path)]) == 1  # no name: the usage is named
 
 

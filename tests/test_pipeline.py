@@ -118,8 +118,9 @@ def test_bad_presets_are_named(tiny_config: Path) -> None:
         ("encoder_steps: 40", "encoder_stepz: 40", r"method 'dora': encoder_stepz \(did you mean encoder_steps"),
         ("n_episodes: 1", "n_episode: 1", r"Preset 'tiny': unknown evaluate keys \['n_episode'\]; use protocols"),
         ("[iid, ns10]", "[iid, ns5]", r"Preset 'tiny': evaluate protocols must be a list of iid, .*\['iid', 'ns5'\]"),
+        ("learning_starts: 100", "learnin_starts: 100", r"collect: sac: Unknown SAC hyperparameters \['learnin_"),
     ],
-    ids=["dora-argument", "evaluate-key", "protocol"],
+    ids=["dora-argument", "evaluate-key", "protocol", "sac-argument"],
 )
 def test_a_typo_in_a_preset_is_named_before_any_work(
     replace: str, typo: str, message: str, tiny_config: Path, tmp_path: Path
