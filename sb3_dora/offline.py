@@ -281,10 +281,11 @@ class OfflineAlgorithm(BaseAlgorithm):
         """
         pending = self._random_state  # a loaded model that has not trained yet saves the states it was loaded with
         if pending is None:
+            # As JSON (numbers and lists), so that the zip's data holds them without pickling.
             self._random_state = {
                 "numpy": self._rng.bit_generator.state,
-                "torch": th.get_rng_state(),
-                "cuda": th.cuda.get_rng_state_all() if th.cuda.is_available() else None,
+                "torch": th.get_rng_state().tolist(),
+                "cuda": [s.tolist() for s in th.cuda.get_rng_state_all()] if th.cuda.is_available() else None,
             }
         try:
             super().save(path, exclude, include)
@@ -297,9 +298,9 @@ class OfflineAlgorithm(BaseAlgorithm):
         if state is None:
             return
         self._rng.bit_generator.state = state["numpy"]
-        th.set_rng_state(state["torch"])
+        th.set_rng_state(th.as_tensor(state["torch"], dtype=th.uint8))  # a list, or a tensor in older saves
         if state["cuda"] is not None and th.cuda.is_available():
-            th.cuda.set_rng_state_all(state["cuda"])
+            th.cuda.set_rng_state_all([th.as_tensor(s, dtype=th.uint8) for s in state["cuda"]])
 
     @classmethod
     def load(  # type: ignore[override]

@@ -167,3 +167,13 @@ def test_a_model_of_a_users_encoder_loads_once_its_class_is_defined(random_colle
     with pytest.raises(UntrustedFileError, match=r"field 'policy_kwargs'.*trusted=True"):
         DORA.load(tmp_path / "local.zip", device="cpu")
     assert DORA.load(tmp_path / "local.zip", device="cpu", trusted=True).policy.context_encoder is not None
+
+
+def test_a_saved_model_pickles_only_what_sb3_itself_pickles(trained_dora: DORA, tmp_path: Path) -> None:
+    # The random states are JSON; the policy class and the spaces are SB3's own pickled fields.
+    trained_dora.save(tmp_path / "model.zip")
+    with zipfile.ZipFile(tmp_path / "model.zip") as archive:
+        data = json.loads(archive.read("data"))
+    pickled = sorted(k for k, v in data.items() if isinstance(v, dict) and ":serialized:" in v)
+    assert pickled == ["action_space", "observation_space", "policy_class"]
+    assert data["_random_state"]["numpy"]["bit_generator"] == "PCG64" and len(data["_random_state"]["torch"]) > 0
