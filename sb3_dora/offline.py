@@ -354,7 +354,7 @@ _LOADERS = {
 }
 
 
-def _saved_policy_class(path: Path) -> tuple[str, str] | None:
+def saved_policy_class(path: Path) -> tuple[str, str] | None:
     """:return: the module and name of the policy class an SB3 zip was saved with, read from its JSON ``data``
     (nothing is unpickled), or None when the file does not say (SB3's load then reports what is wrong)."""
     import json
@@ -378,7 +378,7 @@ def _check_saved_algorithm(cls: type, path: Path) -> None:
 
     :raises ValueError: for a model of another algorithm
     """
-    saved = _saved_policy_class(path)
+    saved = saved_policy_class(path)
     if saved is None:
         return
     module, name = saved

@@ -1,4 +1,5 @@
-"""rl-zoo3 with DORA: ``python -m sb3_dora.zoo train|enjoy [rl-zoo3's arguments] [--preset NAME]``.
+"""rl-zoo3 with DORA: ``python -m sb3_dora.zoo train|enjoy [rl-zoo3's arguments] [--preset NAME]``, and
+``python -m sb3_dora.zoo export --run RUN --method M --seed S --out DIR`` (:mod:`sb3_dora.export`).
 
 The module registers ``dora`` in rl-zoo3's algorithms and the env package in Gymnasium's registry, then runs
 rl-zoo3's own ``train`` or ``enjoy`` with the remaining arguments::
@@ -119,9 +120,15 @@ def main(argv: Sequence[str] | None = None) -> None:
     :param argv: ``["train" | "enjoy", *rl-zoo3 arguments]``, default ``sys.argv[1:]``
     """
     argv = list(sys.argv[1:] if argv is None else argv)
-    if not argv or argv[0] not in ("train", "enjoy"):
-        raise SystemExit("usage: python -m sb3_dora.zoo train|enjoy [rl-zoo3 arguments] [--preset NAME]")
+    if not argv or argv[0] not in ("train", "enjoy", "export"):
+        raise SystemExit(
+            "usage: python -m sb3_dora.zoo train|enjoy [rl-zoo3 arguments] [--preset NAME]\n"
+            "       python -m sb3_dora.zoo export --run RUN --method METHOD --seed SEED --out DIR"
+        )
     command, rest = argv[0], argv[1:]
+    if command == "export":
+        _export(rest)
+        return
     register()
     with tempfile.TemporaryDirectory() as workdir:
         if command == "train":
@@ -137,6 +144,24 @@ def main(argv: Sequence[str] | None = None) -> None:
             zoo_command()
         finally:
             sys.argv = saved_argv
+
+
+def _export(argv: list[str]) -> None:
+    """``export``: one model of an ``sb3-dora run`` folder in rl-zoo3's layout (:mod:`sb3_dora.export`)."""
+    from sb3_dora.export import export_model
+
+    parser = argparse.ArgumentParser(prog="python -m sb3_dora.zoo export", description=export_model.__doc__)
+    parser.add_argument("--run", required=True, help="an sb3-dora run folder")
+    parser.add_argument("--method", default="dora", help="one of the run's methods (default dora)")
+    parser.add_argument("--seed", type=int, default=0, help="one of the run's seeds (default 0)")
+    parser.add_argument("--out", required=True, help="the folder to write (rl-zoo3's -f folder)")
+    args = parser.parse_args(argv)
+    try:
+        folder = export_model(args.run, args.method, args.seed, args.out)
+    except ValueError as error:
+        raise SystemExit(f"python -m sb3_dora.zoo export: error: {error}") from None
+    print(f"exported: {folder.resolve()}")
+    print(f"replay: python -m sb3_dora.zoo enjoy --algo dora --env {folder.name[:-2]} -f {args.out} --exp-id 1")
 
 
 if __name__ == "__main__":

@@ -416,3 +416,39 @@ def test_a_run_with_curves_on_shared_behaviour_data(tmp_path: Path) -> None:
     config.write_text(TINY_DORA_YAML + CURVES_PRESET.replace("design: shared", "design: per-task"))
     with pytest.raises(ValueError, match=r"differ in: collect"):
         pipeline.run(out, preset="tiny-curves", config=config, n_jobs=1, progress_bar=False)
+
+
+def test_a_model_exported_in_rl_zoo3s_layout_loads_back_and_replays(
+    finished_run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    pytest.importorskip("rl_zoo3", reason='the rl-zoo3 integration is an extra: pip install "sb3-dora[zoo]"')
+    import yaml
+
+    from sb3_dora.export import load_exported
+    from sb3_dora.zoo import main as zoo
+
+    env = "DoraPendulumGravity-v0"
+    shared = tmp_path / "shared"
+    zoo(["export", "--run", str(finished_run), "--method", "dora", "--seed", "1", "--out", str(shared)])
+    folder = shared / "dora" / f"{env}_1"
+    assert sorted(p.name for p in folder.iterdir()) == sorted([f"{env}.zip", env, "README.md", "results.csv"])
+    config = yaml.safe_load((folder / env / "config.yml").read_text())  # plain YAML: no tags, no objects
+    assert config["method"] == "dora" and config["seed"] == 1 and config["encoder_steps"] == 40
+    card = (folder / "README.md").read_text()
+    assert card.startswith("---\nlibrary_name: stable-baselines3\n") and "sb3-dora" in card
+    results = pd.read_csv(folder / "results.csv")
+    assert set(results["seed"]) == {1} and set(results["method"]) == {"dora"}
+    iid = results.loc[results["protocol"] == "iid", "normalized_return"].mean()
+    assert f"| iid | {int((results['protocol'] == 'iid').sum())} | {iid:.1f} |" in card
+
+    original, loaded = DORA.load(pipeline.model_path(finished_run, "dora", 1)), load_exported(shared)
+    obs = np.linspace(-0.5, 0.5, original.observation_space.shape[0], dtype=np.float32)[None]
+    assert np.array_equal(original.predict(obs, deterministic=True)[0], loaded.predict(obs, deterministic=True)[0])
+    assert isinstance(load_exported(folder), DORA)
+    capsys.readouterr()
+    zoo(["enjoy", "--env", env, "-f", str(shared), "--exp-id", "1", "--no-render", "-n", "60", "--device", "cpu"])
+    assert "Mean reward" in capsys.readouterr().out  # rl-zoo3's replay of the exported folder
+    with pytest.raises(SystemExit, match=r"no trained model of method 'nope'.*sb3-dora train --out"):
+        zoo(["export", "--run", str(finished_run), "--method", "nope", "--out", str(tmp_path / "x")])
+    with pytest.raises(ValueError, match="holds 0 exported models"):
+        load_exported(tmp_path)
