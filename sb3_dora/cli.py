@@ -173,10 +173,14 @@ def _run_settings(args: argparse.Namespace) -> tuple[Path, dict]:
                     f"with `sb3-dora run --out {out} --preset {settings['preset']} --methods {','.join(args.methods)}`."
                 )
             settings["methods"] = {m: settings["methods"][m] for m in args.methods}
+        if args.command != "report" and args.backend == "local":
+            pipeline.check_device_here(settings["dora"].get("device"))
         return out, settings
     settings = pipeline.resolve_settings(
         args.env, args.preset or "quickstart", args.seeds, args.config, args.methods, args.precision, args.device
     )
+    if args.command != "report" and args.backend == "local":  # before the folder is made or anything runs
+        pipeline.check_device_here(settings["dora"].get("device"))
     if args.command == "run":
         pipeline.check_report_requirements(settings)  # before minutes of work, not after them
     elif not (out / "data").is_dir():  # a stage of a run that has no data yet: nothing to write run.json for
@@ -233,6 +237,10 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
         return 0
     if args.name is None or args.out is None:
         raise ValueError("name an experiment and a folder: sb3-dora experiment NAME --out DIR (--list shows them)")
+    if args.backend == "local":
+        from sb3_dora.pipeline import check_device_here
+
+        check_device_here(args.device)
     report = experiments.run_experiment(
         args.name,
         args.out,
@@ -436,6 +444,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         for spec in getattr(args, "encoder", None) or ():
             import_encoder(spec)
+        out = getattr(args, "out", None)
+        if out is not None and Path(out).exists() and not Path(out).is_dir():
+            raise ValueError(f"--out {out} is a file, not a folder: give a folder (it is made when missing).")
         with _sigterm_as_ctrl_c():
             return args.func(args)
     except (DatasetError, ValueError) as error:

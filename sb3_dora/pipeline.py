@@ -233,6 +233,25 @@ def check_device(device: str) -> str:
     return device
 
 
+def check_device_here(device: str | None) -> None:
+    """Refuse, before any work, a GPU device on a machine that has none (or fewer): the run's trainings would
+    fail only after the collection.
+
+    :param device: a device of :func:`check_device`, or None
+    :raises ValueError: naming the device and the GPUs there are
+    """
+    import torch
+
+    if device is None or not device.startswith("cuda"):
+        return
+    index, count = torch.device(device).index or 0, torch.cuda.device_count() if torch.cuda.is_available() else 0
+    if index >= count:
+        raise ValueError(
+            f"--device {device}: this machine has {count} CUDA GPU(s); use --device cpu or auto here, or "
+            "--backend ray with a cluster that has GPUs."
+        )
+
+
 def resolve_settings(
     env_id: str | None,
     preset: str,

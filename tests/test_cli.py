@@ -145,6 +145,21 @@ def test_bad_arguments_are_refused_before_any_work(tmp_path: Path, capsys: pytes
     assert sorted(p.name for p in tmp_path.iterdir()) == ["empty"] and not list(empty.iterdir())  # nothing written
 
 
+def test_an_out_that_is_a_file_or_a_gpu_that_is_not_there_is_refused_before_any_work(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    afile = tmp_path / "afile"
+    afile.write_text("mine")
+    for command in (["run", "--out", str(afile)], ["collect", "--env", "DoraPendulumGravity-v0", "--out", str(afile)]):
+        assert main(command) == 1
+        assert f"--out {afile} is a file, not a folder" in capsys.readouterr().err
+    assert afile.read_text() == "mine"
+    for command in (["run", "--out", str(tmp_path / "r")], ["experiment", "no-debias", "--out", str(tmp_path / "e")]):
+        assert main([*command, "--device", "cuda:99"]) == 1
+        assert "--device cuda:99: this machine has" in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["afile"]
+
+
 def test_a_presets_checkpoint_frequency_is_checked(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     import yaml
 
