@@ -177,3 +177,19 @@ def test_a_saved_model_pickles_only_what_sb3_itself_pickles(trained_dora: DORA, 
     pickled = sorted(k for k, v in data.items() if isinstance(v, dict) and ":serialized:" in v)
     assert pickled == ["action_space", "observation_space", "policy_class"]
     assert data["_random_state"]["numpy"]["bit_generator"] == "PCG64" and len(data["_random_state"]["torch"]) > 0
+
+
+def test_a_model_saved_by_an_earlier_version_loads_and_trains_on(trained_dora: DORA, tmp_path: Path) -> None:
+    # Earlier versions pickled the random states (a torch tensor among them); they are read by the restricted
+    # reader, and the loaded model restores them as before.
+    trained_dora.save(tmp_path / "model.zip")
+    th.manual_seed(123)
+    state = {"numpy": np.random.default_rng(5).bit_generator.state, "torch": th.get_rng_state(), "cuda": None}
+    old = _with_field(tmp_path / "model.zip", tmp_path / "old.zip", "_random_state", state)
+    loaded = DORA.load(old, device="cpu", dataset=trained_dora.dataset)
+    th.manual_seed(0)
+    loaded._restore_random_state()
+    assert th.equal(th.get_rng_state(), state["torch"])
+    assert loaded._rng.bit_generator.state == state["numpy"]
+    loaded.learn(2, reset_num_timesteps=False)
+    assert loaded.num_timesteps == trained_dora.num_timesteps + 2
