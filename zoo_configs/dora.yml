@@ -1,4 +1,4 @@
-# DORA (SPEC 4-5, paper Table 4), rl-zoo format keyed by env id: the keys are DORA's constructor arguments, plus
+# DORA (the paper's Table 4), rl-zoo format keyed by env id: the keys are DORA's constructor arguments, plus
 # rl-zoo's n_timesteps (CQL gradient steps) and the offline dataset's folder. rl-zoo3 reads it as it is:
 #   python -m sb3_dora.zoo train --algo dora --env DoraPendulumGravity-v0 --conf-file zoo_configs/dora.yml
 # The paper gives the encoder's budget (2,000,000 steps; 400,000 for Pendulum-gravity) but not the CQL stage's:

@@ -1,4 +1,4 @@
-# Behaviour-data collection (SPEC 3): SAC from Stable-Baselines3, trained on one training task at a time;
+# Behaviour-data collection: SAC from Stable-Baselines3, trained on one training task at a time;
 # every transition it experiences becomes that task's offline dataset (the paper's replay-buffer datasets).
 # rl-zoo format, keyed by env id. n_timesteps is the number of transitions per task (paper: 200,000; 40,000
 # for Pendulum-gravity). The other values are rl-zoo's SAC settings for the MuJoCo envs, with learning_starts

@@ -5,7 +5,7 @@ of 128 units, ReLU by default as the paper names no activation, a GRU of 64 unit
 
 The distribution ``p_phi(z | tau)`` is a Gaussian ``N(mu_phi(tau), latent_std^2 I)`` with a fixed standard
 deviation: ``forward`` returns its mean, the policy sees the mean, and the KL of the debias loss is the exact KL
-between two such Gaussians, ``||mu_1 - mu_2||^2 / (2 latent_std^2)`` (SPEC 4: the deterministic encoder as a
+between two such Gaussians, ``||mu_1 - mu_2||^2 / (2 latent_std^2)`` (the deterministic encoder as a
 Gaussian of fixed width).
 
 Where this implementation chooses what the paper leaves open (each value recorded in ``zoo_configs/dora.yml``):
@@ -18,7 +18,7 @@ Where this implementation chooses what the paper leaves open (each value recorde
   all-padding prefix carries no behaviour-policy information to remove. By default both sides of the KL receive
   gradients (``detach_prefix=False``), as Eq. 5 is written.
 
-The authors' code (``loss/encoder_loss.py``, ``trainer/encoder_trainer.py``) departs from the paper (SPEC 8);
+The authors' code (``loss/encoder_loss.py``, ``trainer/encoder_trainer.py``) departs from the paper;
 each departure is an option, off by default:
 
 - ``authors_distortion=True``: their "gauss InfoNCE" over task means. The moving average uses their rate

@@ -1,4 +1,4 @@
-"""Contextual CQL (SPEC 5), DORA's offline learner: OfflineRL-Kit's CQL(H) on ``[s, z]``, read top to bottom.
+"""Contextual CQL, DORA's offline learner: OfflineRL-Kit's CQL(H) on ``[s, z]``, read top to bottom.
 
 Where it differs from OfflineRL-Kit:
 

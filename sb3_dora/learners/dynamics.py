@@ -8,7 +8,7 @@ log-likelihood plus per-layer weight decay and a bound term, each member on its 
 member restored to its best epoch, and the 5 best members kept as elites. A sample comes from one random elite.
 
 The input has the transition's ``z`` besides ``(s, a)``: one model of ten tasks' dynamics would otherwise average
-them (BASELINES.md 5); the rollouts hold the start transition's ``z`` fixed.
+them; the rollouts hold the start transition's ``z`` fixed.
 
 Three things the reference does not do, none of which changes a value beyond rounding:
 

@@ -10,7 +10,7 @@ of the task's prompt trajectories. Loss: the MSE of the predicted actions on the
 weight decay 1e-4), linear warm-up over ``warmup_steps`` (10,000), gradient norm clipped at 0.25. States are
 standardised with the data's mean and std, returns-to-go divided by ``return_scale``.
 
-Test time (the paper does not say; this is our reading, BASELINES.md 4): no trajectory may be collected before
+Test time (the paper does not say; this is our reading): no trajectory may be collected before
 the test, so the prompt is the agent's own last ``prompt_len`` = 8 steps (the history length every method gets),
 and the return-to-go starts at ``target_return``, by default the data's best episode return.
 
