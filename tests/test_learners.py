@@ -180,6 +180,7 @@ def test_edac_trains_saves_and_loads(random_collected: Path, tmp_path: Path) -> 
     assert len(logs) == 10 and all(math.isfinite(float(v)) for step in logs for v in step.values())
     assert {"diversity_penalty", "td_loss", "critic_loss", "actor_loss"} <= set(logs[0])
     assert all(float(step["ent_coef"]) <= 1.0 for step in logs)
+    del model._accumulate  # the test's own function: a saved lambda would be refused by the loader
     model.save(tmp_path / "edac.zip")
     loaded = DORA.load(tmp_path / "edac.zip")
     assert loaded.learner == "edac" and loaded.learner_kwargs == {"n_critics": 5, "eta": 1.0}
@@ -421,6 +422,7 @@ def test_the_learners_train_in_bfloat16_and_save_float32(
     model._accumulate = lambda step_logs: logs.append(step_logs)
     model.learn(5)
     assert all(math.isfinite(float(v)) for step in logs[5:] for v in step.values()) and len(logs) == 10
+    del model._accumulate  # the test's own function: a saved lambda would be refused by the loader
     model.save(tmp_path / "m.zip")
     loaded = DORA.load(tmp_path / "m.zip")
     assert {p.dtype for p in loaded.policy.parameters()} == {th.float32}

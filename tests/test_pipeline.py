@@ -429,19 +429,19 @@ def test_a_model_exported_in_rl_zoo3s_layout_loads_back_and_replays(
 
     env = "DoraPendulumGravity-v0"
     shared = tmp_path / "shared"
-    zoo(["export", "--run", str(finished_run), "--method", "dora", "--seed", "1", "--out", str(shared)])
+    zoo(["export", "--run", str(finished_run), "--method", "dora", "--seed", "0", "--out", str(shared)])
     folder = shared / "dora" / f"{env}_1"
     assert sorted(p.name for p in folder.iterdir()) == sorted([f"{env}.zip", env, "README.md", "results.csv"])
     config = yaml.safe_load((folder / env / "config.yml").read_text())  # plain YAML: no tags, no objects
-    assert config["method"] == "dora" and config["seed"] == 1 and config["encoder_steps"] == 40
+    assert config["method"] == "dora" and config["seed"] == 0 and config["encoder_steps"] == 40
     card = (folder / "README.md").read_text()
     assert card.startswith("---\nlibrary_name: stable-baselines3\n") and "sb3-dora" in card
     results = pd.read_csv(folder / "results.csv")
-    assert set(results["seed"]) == {1} and set(results["method"]) == {"dora"}
+    assert set(results["seed"]) == {0} and set(results["method"]) == {"dora"}
     iid = results.loc[results["protocol"] == "iid", "normalized_return"].mean()
     assert f"| iid | {int((results['protocol'] == 'iid').sum())} | {iid:.1f} |" in card
 
-    original, loaded = DORA.load(pipeline.model_path(finished_run, "dora", 1)), load_exported(shared)
+    original, loaded = DORA.load(pipeline.model_path(finished_run, "dora", 0)), load_exported(shared)
     obs = np.linspace(-0.5, 0.5, original.observation_space.shape[0], dtype=np.float32)[None]
     assert np.array_equal(original.predict(obs, deterministic=True)[0], loaded.predict(obs, deterministic=True)[0])
     assert isinstance(load_exported(folder), DORA)
