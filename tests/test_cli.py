@@ -62,7 +62,7 @@ def test_bad_task_and_seed_lists_are_refused(
     assert not list(tmp_path.iterdir())
     with pytest.raises(SystemExit):
         main(["collect", "--env", "DoraPendulumGravity-v0", "--out", "x", "--seed", "-1"])
-    assert "argument --seed: expected an integer >= 0; got '-1'" in capsys.readouterr().err
+    assert "argument --seed: expected an integer >= 0, got '-1'" in capsys.readouterr().err
 
 
 def test_version_names_the_package_and_its_main_dependencies(capsys: pytest.CaptureFixture[str]) -> None:
