@@ -361,7 +361,7 @@ presets:
           net_arch: [64, 64]
   # The seven encoder methods where a context is measured to pay: Pendulum-gravity on the paper's per-task
   # behaviour data at the context-value preset's budget, where the oracle's IQM interval lies above cql's from
-  # 16,000 CQL steps on (benchmarks/context_value.md). Its seven-method results are not measured yet.
+  # 16,000 CQL steps on (benchmarks/context_value.md, where its results are; CORRO's are not complete yet).
   benchmark:
     <<: *context_value
     methods:
