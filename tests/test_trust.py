@@ -5,7 +5,9 @@ from __future__ import annotations
 import base64
 import io
 import json
+import os
 import pickle
+import subprocess
 import sys
 import zipfile
 from pathlib import Path
@@ -129,6 +131,19 @@ def test_a_config_cannot_make_the_process_import_a_module(tmp_path: Path, monkey
     assert resolve_encoder_class("SideEffectEncoder") is imported
     with pytest.raises(ValueError, match="module:Class"):
         import_encoder("side_effect_encoders.SideEffectEncoder")
+    # A job's process (a fresh interpreter that inherits the environment) finds it by name too.
+    job = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            "from sb3_dora.encoders.base import resolve_encoder_class as r; print(r('SideEffectEncoder').__module__)",
+        ],
+        env={**os.environ, "PYTHONPATH": os.pathsep.join([str(package), *sys.path])},
+        capture_output=True,
+        text=True,
+        check=False,
+    )
+    assert job.stdout.strip() == "side_effect_encoders", job.stderr
 
 
 class ModuleLevelEncoder(ContextEncoder):
