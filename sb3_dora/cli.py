@@ -152,33 +152,17 @@ def _run_settings(args: argparse.Namespace) -> tuple[Path, dict]:
     from sb3_dora import pipeline
 
     out = Path(args.out)
-    if args.command != "run" and args.preset is None and args.env is None:
-        settings = pipeline.read_settings(out)  # a stage of an existing run (raises if DIR is not one)
-        if args.seeds is not None:
-            settings["seeds"] = args.seeds
-        for key, given, default in (("precision", args.precision, "float32"), ("device", args.device, "auto")):
-            ran = settings["dora"].get(key, default)
-            if given is not None and given != ran:
-                raise ValueError(
-                    f"{out} was run with {key} {ran!r}, not {given!r}: leave --{key} out to go on with it, or use "
-                    "another --out."
-                )
-        if args.methods is not None:
-            missing = [m for m in args.methods if m not in settings["methods"]]
-            if missing:
-                raise ValueError(
-                    f"{out} has not run {', '.join(missing)} (it has {', '.join(settings['methods'])}): add them "
-                    f"with `sb3-dora run --out {out} --preset {settings['preset']} --methods {','.join(args.methods)}`."
-                )
-            settings["methods"] = {m: settings["methods"][m] for m in args.methods}
-        if args.command != "report" and args.backend == "local":
-            pipeline.check_device_here(settings["dora"].get("device"))
-        return out, settings
-    settings = pipeline.resolve_settings(
-        args.env, args.preset or "quickstart", args.seeds, args.config, args.methods, args.precision, args.device
-    )
+    existing = args.command != "run" and args.preset is None and args.env is None
+    if existing:
+        settings = _saved_settings(args, out)
+    else:
+        settings = pipeline.resolve_settings(
+            args.env, args.preset or "quickstart", args.seeds, args.config, args.methods, args.precision, args.device
+        )
     if args.command != "report" and args.backend == "local":  # before the folder is made or anything runs
         pipeline.check_device_here(settings["dora"].get("device"))
+    if existing:
+        return out, settings
     if args.command == "run":
         pipeline.check_report_requirements(settings)  # before minutes of work, not after them
     elif not (out / "data").is_dir():  # a stage of a run that has no data yet: nothing to write run.json for
@@ -187,6 +171,32 @@ def _run_settings(args: argparse.Namespace) -> tuple[Path, dict]:
             f"with `sb3-dora run --out {out} --preset {settings['preset']}` (it collects first)."
         )
     return pipeline.prepare_run(out, settings), settings
+
+
+def _saved_settings(args: argparse.Namespace, out: Path) -> dict:
+    """The settings of an existing run folder, with the command line's seeds and methods; other precision or
+    device refused."""
+    from sb3_dora import pipeline
+
+    settings = pipeline.read_settings(out)  # a stage of an existing run (raises if DIR is not one)
+    if args.seeds is not None:
+        settings["seeds"] = args.seeds
+    for key, given, default in (("precision", args.precision, "float32"), ("device", args.device, "auto")):
+        ran = settings["dora"].get(key, default)
+        if given is not None and given != ran:
+            raise ValueError(
+                f"{out} was run with {key} {ran!r}, not {given!r}: leave --{key} out to go on with it, or use "
+                "another --out."
+            )
+    if args.methods is not None:
+        missing = [m for m in args.methods if m not in settings["methods"]]
+        if missing:
+            raise ValueError(
+                f"{out} has not run {', '.join(missing)} (it has {', '.join(settings['methods'])}): add them "
+                f"with `sb3-dora run --out {out} --preset {settings['preset']} --methods {','.join(args.methods)}`."
+            )
+        settings["methods"] = {m: settings["methods"][m] for m in args.methods}
+    return settings
 
 
 def _checkpoint(args: argparse.Namespace) -> dict[str, float]:

@@ -371,7 +371,9 @@ def _evaluate_settings(preset: str, evaluate: dict[str, Any] | None) -> dict[str
         )
     for key in ("n_episodes", "max_episode_steps"):
         n = evaluate.get(key)
-        if (n is not None or key == "n_episodes") and (isinstance(n, bool) or not isinstance(n, int) or n < 1):
+        if key == "max_episode_steps" and n is None:  # left out or null: the env's own limit
+            continue
+        if isinstance(n, bool) or not isinstance(n, int) or n < 1:
             raise ValueError(f"Preset {preset!r}: evaluate {key} must be a positive integer, got {n!r}.")
     return evaluate
 
@@ -389,9 +391,12 @@ def check_method_arguments(settings: dict[str, Any], method: str, where: str) ->
     known = set(inspect.signature(algorithm.__init__).parameters) - {"self", "dataset", "env"} | {"n_timesteps"}
     unknown = sorted(set(method_settings(settings, method)) - known)
     if unknown:
-        hints = [f"{k} (did you mean {', '.join(difflib.get_close_matches(k, known, n=2))}?)" for k in unknown]
+        hints = []
+        for key in unknown:
+            close = difflib.get_close_matches(key, known, n=2)
+            hints.append(f"{key} (did you mean {', '.join(close)}?)" if close else key)
         raise ValueError(
-            f"{where}: {', '.join(h.replace(' (did you mean ?)', '') for h in hints)} "
+            f"{where}: {', '.join(hints)} "
             f"{'is not an argument' if len(unknown) == 1 else 'are not arguments'} of {algorithm.__name__}; see "
             f"help({algorithm.__name__}) for its arguments."
         )
