@@ -32,7 +32,7 @@ def child(args: argparse.Namespace) -> None:
     from dora_updates import PRESETS, encoder_step, minor_faults, synthetic_dataset
 
     from sb3_dora import DORA
-    from sb3_dora.allocator import retain_freed_memory
+    from sb3_dora.kernels.allocator import retain_freed_memory
 
     retain_freed_memory()  # as DORA's training does it; SB3_DORA_RETAIN_FREED_MEMORY=0 turns it off
     data = synthetic_dataset()

@@ -11,7 +11,11 @@ Each folder is a run of ``sb3-dora experiment context-value`` (preset ``context-
   (the confound's size: under the per-task design each task's data has its own quality);
 - the wall time the run took, read from the ``/usr/bin/time -v`` log beside it when there is one.
 
-    python benchmarks/context_value.py runs/cv-pendulum runs/cv-pendulum-shared --out PAGE.md [--logs a.log,b.log]
+    python benchmarks/context_value.py runs/cv-pendulum runs/cv-pendulum-shared [--out PAGE.md] [--logs a.log,b.log]
+
+The page goes to the documentation's results, ``docs/results/context_value.md``, unless ``--out`` names another
+file. It records the commit of the checkout that wrote it; a run folder does not record the commit it was made
+with, so say which code ran the runs when that was another.
 """
 
 from __future__ import annotations
@@ -19,6 +23,7 @@ from __future__ import annotations
 import argparse
 import json
 import re
+import subprocess
 import sys
 from pathlib import Path
 
@@ -132,17 +137,44 @@ def run_section(run: Path, log: Path | None) -> list[str]:
     return lines
 
 
+#: The page this script writes by default: the context-value study's page of the documentation.
+DEFAULT_PAGE = Path(__file__).resolve().parents[1] / "docs" / "results" / "context_value.md"
+
+
+def _commit() -> str:
+    """:return: the short commit of this checkout, marked when the working tree has uncommitted changes."""
+    root = Path(__file__).resolve().parents[1]
+    try:
+        commit = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True, text=True, check=True
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"], cwd=root, capture_output=True, text=True
+        ).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown (not a git checkout)"
+    return f"{commit} (with uncommitted changes)" if dirty else commit
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("runs", nargs="+", type=Path, help="run folders of `sb3-dora experiment context-value`")
-    parser.add_argument("--out", type=Path, required=True, help="the markdown page to write")
+    parser.add_argument(
+        "--out", type=Path, default=DEFAULT_PAGE, help="the markdown page to write (default: the documentation's)"
+    )
     parser.add_argument("--logs", default="", help="comma-separated /usr/bin/time -v logs, one per run, in order")
+    parser.add_argument(
+        "--code", default=None, help="which commits' code ran the runs (a run folder does not record it), for the page"
+    )
     args = parser.parse_args(argv)
     logs = [Path(p) for p in args.logs.split(",") if p] or [None] * len(args.runs)
     if len(logs) != len(args.runs):
         parser.error(f"--logs names {len(logs)} files for {len(args.runs)} runs: give one per run.")
     command = " ".join(["python benchmarks/context_value.py", *sys.argv[1:]]) if argv is None else " ".join(argv)
-    lines = ["# The context-value study", "", f"Made by `{command}`.", ""]
+    lines = ["# The context-value study", "", f"Made by `{command}` at commit {_commit()}."]
+    if args.code:
+        lines.append(f"The runs' code: {args.code}.")
+    lines.append("")
     for run, log in zip(args.runs, logs, strict=True):
         lines += run_section(run, log)
     args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -154,7 +154,8 @@ def main() -> None:
             undo()
         print(f"\npreset {preset}")
         print(f"{'part':<48}" + "".join(f" {p:>9} {'share':>6}" for p in precisions))
-        for part, label in part_labels(PRESETS[preset]["batch_size"], PRESETS[preset]["cql_n_actions"]).items():
+        sizes = PRESETS[preset]["batch_size"], PRESETS[preset]["learner_kwargs"]["cql_n_actions"]
+        for part, label in part_labels(*sizes).items():
             cells = ""
             for precision in precisions:
                 median = statistics.median(times[precision][part])

@@ -4,7 +4,7 @@ At the CQL step's shapes (2 critics x 7936 rows x 256 units: 256 states x (1 + 3
 over an activation is a pass over 8 MB (bfloat16). This times, in milliseconds per call, the kernels that
 ``EnsembleCritic``'s fused passes use against the ones autograd would: ``relu`` and its backward as float
 kernels and as integer kernels on the same bits (``relu_`` and ``relu_backward_`` of
-``sb3_dora.bits``; the backward into a new tensor, as autograd's, and in place), the bias gradient's
+``sb3_dora.kernels.bits``; the backward into a new tensor, as autograd's, and in place), the bias gradient's
 reduction, a plain copy for scale; one Adam step of the paper-size critics' parameters, foreach against
 fused; and single matmuls at the shapes of a DORA update (the critics' CQL pass, the actor's and the critics'
 256- and 512-row passes, the GRU encoder's input projection and recurrent step), where bfloat16's fixed cost per
@@ -21,8 +21,8 @@ import time
 
 import torch as th
 
-from sb3_dora.bits import SIGNED_VIEWS, relu_, relu_backward_
 from sb3_dora.dora.policies import EnsembleCritic
+from sb3_dora.kernels.bits import SIGNED_VIEWS, relu_, relu_backward_
 
 
 def per_call_ms(fn, calls: int) -> float:

@@ -21,8 +21,8 @@ import time
 import torch as th
 from dora_updates import synthetic_dataset
 
-from sb3_dora.allocator import retain_freed_memory
 from sb3_dora.encoders.corro import CorroEncoder
+from sb3_dora.kernels.allocator import retain_freed_memory
 
 
 def main() -> None:

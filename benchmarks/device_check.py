@@ -84,7 +84,7 @@ def main() -> int:
     precisions = parse_names(parser, args.precisions, {"float32": None, "bfloat16": None})
     known = dict.fromkeys(load_methods())
     methods = parse_names(parser, args.methods, known) if args.methods else list(known)
-    settings = resolve_settings("DoraCheetahGravity-v0", args.preset, methods=methods)
+    settings = resolve_settings(env_id="DoraCheetahGravity-v0", preset=args.preset, methods=methods)
     device = th.device(args.device)
     sync = th.cuda.synchronize if device.type == "cuda" else (lambda: None)
     name = th.cuda.get_device_name(device) if device.type == "cuda" else device.type

@@ -46,18 +46,29 @@ def preset_sizes(name: str) -> dict:
     """The update's sizes in ``sb3-dora run --preset NAME`` (``zoo_configs/dora.yml``): the env's settings with
     the preset's ``dora`` entries over them, as the pipeline merges them.
 
-    :return: ``batch_size``, ``encoder_batch_size``, ``cql_n_actions`` and ``policy_kwargs.net_arch``
+    :return: ``batch_size``, ``encoder_batch_size``, the CQL learner's ``learner_kwargs.cql_n_actions`` and
+        ``policy_kwargs.net_arch``
     """
     preset = load_presets()[name]
     dora = merge(load_hyperparams(preset["env"], default_config_path("dora")), preset.get("dora") or {})
-    sizes = {key: dora[key] for key in ("batch_size", "encoder_batch_size", "cql_n_actions")}
-    return {**sizes, "policy_kwargs": dict(net_arch=dora["policy_kwargs"]["net_arch"])}
+    sizes = {key: dora[key] for key in ("batch_size", "encoder_batch_size")}
+    learner_kwargs = dict(cql_n_actions=dora["learner_kwargs"]["cql_n_actions"])
+    return {
+        **sizes,
+        "learner_kwargs": learner_kwargs,
+        "policy_kwargs": dict(net_arch=dora["policy_kwargs"]["net_arch"]),
+    }
 
 
 #: The sizes of the timed updates: the paper's (``dora.yml``'s env settings), and those of the pipeline's
 #: ``cpu`` and ``quickstart`` presets.
 PRESETS = {
-    "paper": dict(batch_size=256, encoder_batch_size=256, cql_n_actions=10, policy_kwargs=dict(net_arch=[256] * 3)),
+    "paper": dict(
+        batch_size=256,
+        encoder_batch_size=256,
+        learner_kwargs=dict(cql_n_actions=10),
+        policy_kwargs=dict(net_arch=[256] * 3),
+    ),
     "cpu": preset_sizes("cpu"),
     "quickstart": preset_sizes("quickstart"),
 }
@@ -168,22 +179,20 @@ def method_encoder_rates(data: MultiTaskDataset, device: th.device, seconds: flo
 
 def learner_rates(data: MultiTaskDataset, device: th.device, seconds: float, sync, precisions: list[str]) -> None:
     """Print the offline step's updates per second of every learner at the paper's sizes, and Prompt-DT's."""
-    from sb3_dora.learners import LEARNERS
+    from sb3_dora.learners import LEARNERS, inherited_learner_kwargs
 
     print(f"\n{'learner':<8} {'precision':<9} {'critics':>7} {'upd/s':>7}")
     for name in LEARNERS:
+        # The paper preset's learner_kwargs are CQL's: each learner takes those it has (COMBO's conservative term
+        # all of them, EDAC none), and COMBO fits its dynamics for one epoch first, not timed (its rollouts,
+        # every 1000 steps, neither).
+        learner_kwargs = inherited_learner_kwargs(PRESETS["paper"], name)
+        if name == "combo":
+            learner_kwargs["dynamics_max_epochs"] = 1
+        preset = {**PRESETS["paper"], "learner_kwargs": learner_kwargs}
         for precision in precisions:
-            # COMBO: its dynamics fitted for one epoch first, not timed; its rollouts (every 1000 steps) neither.
-            extra = {"learner_kwargs": {"dynamics_max_epochs": 1}} if name == "combo" else {}
             model = DORA(
-                dataset=data,
-                encoder_steps=0,
-                device=device,
-                seed=0,
-                precision=precision,
-                learner=name,
-                **PRESETS["paper"],
-                **extra,
+                dataset=data, encoder_steps=0, device=device, seed=0, precision=precision, learner=name, **preset
             )
             model.train_encoder(0)
             labels = model._label_transitions()
@@ -333,7 +342,7 @@ def main() -> None:
     if args.main_only:
         return
     paper = PRESETS["paper"]
-    rows = paper["batch_size"] * (1 + 3 * paper["cql_n_actions"])
+    rows = paper["batch_size"] * (1 + 3 * paper["learner_kwargs"]["cql_n_actions"])
     print(f"\nthe paper-size critic's matmuls alone ({rows} rows, forward and backward products, nothing else):")
     for precision in precisions:
         ceiling = critic_matmul_ceiling(device, args.seconds / 2, sync, dtypes[precision], rows, 17 + 2 + 6, 256, 3)

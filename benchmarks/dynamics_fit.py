@@ -31,7 +31,7 @@ import numpy as np
 import torch as th
 
 import sb3_dora
-from sb3_dora.allocator import retain_freed_memory
+from sb3_dora.kernels.allocator import retain_freed_memory
 from sb3_dora.learners.dynamics import GaussianEnsemble
 
 IN_DIM, OUT_DIM = 17 + 2 + 6, 17 + 1

@@ -12,7 +12,7 @@ float32.
 
     python benchmarks/gru_bptt.py [--threads N] [--rounds 20]
 
-Not used by the library: it measured no gain (benchmarks/RESULTS.md), so the encoders keep ``nn.GRU``.
+Not used by the library: it measured no gain (docs/performance.md, "The encoder"), so the encoders keep ``nn.GRU``.
 """
 
 from __future__ import annotations

@@ -10,7 +10,7 @@ inner 512. It prints the median and the minimum of ``--steps`` timed steps after
 
 ``--draws`` also times the 64-bit draws of the step's largest mask (the feed-forward block's
 ``(160 x 84, 512)``, a quarter as many draws as elements): torch's ``random_`` on ``int64`` (the Mersenne Twister
-on a CPU) against NumPy's ``PCG64DXSM``, which :mod:`sb3_dora.promptdt.dropout` uses there.
+on a CPU) against NumPy's ``PCG64DXSM``, which :mod:`sb3_dora.kernels.dropout` uses there.
 """
 
 from __future__ import annotations

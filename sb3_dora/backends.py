@@ -16,6 +16,9 @@ backend changes where the jobs run, never what they write:
 
 Every job runs with the same number of torch threads whatever the backend (default 1): torch's float reductions
 depend on it, and with it fixed the same job gives the same numbers serially, in processes and on Ray.
+
+Why one module of this length: the three backends share one contract (the file rules above) and its tests;
+kept together, a change to the contract is one diff.
 """
 
 from __future__ import annotations

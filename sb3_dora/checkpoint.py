@@ -14,22 +14,23 @@ one complete checkpoint remains; a damaged one is detected when it is loaded, an
 from __future__ import annotations
 
 import os
+import re
 import signal
 import sys
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from types import FrameType
 from typing import Any, TypeVar
 
 import torch as th
-from stable_baselines3.common.logger import CSVOutputFormat, Logger, configure
+from stable_baselines3.common.logger import CSVOutputFormat, KVWriter, Logger, TensorBoardOutputFormat, configure
 
 from sb3_dora.atomic import written_atomically
 from sb3_dora.trust import UntrustedFileError
 
-#: Defaults: cheap against the training (see benchmarks/RESULTS.md, "Checkpoint cost").
+#: Defaults: cheap against the training (docs/performance.md, "Checkpoints").
 CHECKPOINT_EVERY_STEPS = 10_000
 CHECKPOINT_EVERY_MINUTES = 10.0
 
@@ -218,13 +219,117 @@ class ResumedCSVOutputFormat(CSVOutputFormat):
         self.file.seek(0, os.SEEK_END)
 
 
-def resumed_logger(folder: str | os.PathLike, rows: int, formats: list[str]) -> Logger:
+#: The stages whose logs TensorBoard keeps apart, each in its own subfolder of the log folder, on its own step axis.
+LOG_STAGES = ("encoder", "train")
+
+
+def log_stage(key: str) -> str:
+    """The stage a logged key belongs to: DORA's encoder stage dumps its keys (``encoder/...``) at encoder steps, 1
+    to ``encoder_steps``; everything else (``train/...``, COMBO's ``dynamics/...``, Prompt-DT's) is dumped at the
+    gradient steps of the stage after it, which count from 1 again.
+
+    :param key: an SB3 logger key
+    :return: ``"encoder"`` or ``"train"``
+    """
+    return "encoder" if key.startswith("encoder/") else "train"
+
+
+def relogged_steps(model: Any) -> dict[str, int]:
+    """The first step of each stage whose logs a model will write again when it trains on: the steps after the
+    last dump it had made when it was saved (a fresh model: 1, every step).
+
+    :param model: a DORA or Prompt-DT (an :class:`~sb3_dora.offline.OfflineAlgorithm`), fresh or loaded from a
+        checkpoint
+    :return: stage (:data:`LOG_STAGES`) -> step
+    """
+    steps = {"encoder": getattr(model, "encoder_steps_done", 0) + 1, "train": model.num_timesteps + 1}
+    if model._log_count:
+        # Sums not dumped yet: the saved step itself was not logged, and will be when its stage dumps next (the
+        # CQL stage's last dump comes after its last checkpoint, at the same step).
+        steps["encoder" if not getattr(model, "encoder_trained", True) else "train"] -= 1
+    return steps
+
+
+_EVENT_FILE = re.compile(r"events\.out\.tfevents\.(\d+)\.")
+
+
+class PurgingTensorBoardOutputFormat(TensorBoardOutputFormat):
+    """SB3's TensorBoard output in ``folder`` whose writer first hides, in TensorBoard, the events of earlier
+    writers of the folder at ``purge_step`` and above (``SummaryWriter(purge_step=...)``): the steps a resumed
+    training logs again appear once.
+
+    TensorBoard reads a folder's event files in the order of their names, which begin with the second they were
+    opened in, and applies a purge to the files read before it: this writer's file is opened in a later second
+    than any file already there (it waits for the next second if need be: in practice only when a training is
+    resumed within the second it stopped in), so that it is read after them.
+
+    :param folder: the folder of the event files
+    :param purge_step: the first step to hide, or None to hide nothing
+    """
+
+    def __init__(self, folder: str | os.PathLike, purge_step: int | None = None) -> None:
+        from torch.utils.tensorboard import SummaryWriter
+
+        folder = Path(folder)
+        if purge_step is not None and folder.is_dir():
+            newest = max((int(m.group(1)) for p in folder.iterdir() if (m := _EVENT_FILE.match(p.name))), default=-1)
+            now = time.time()
+            if 0 <= newest - int(now) <= 1:  # a file from further ahead comes from another clock: no wait helps
+                time.sleep(newest + 1 - now)
+        # As SB3's __init__, with the purge step (SB3 opens its SummaryWriter without one).
+        self.writer = SummaryWriter(log_dir=str(folder), purge_step=purge_step)
+        self._is_closed = False
+
+
+class StagedTensorBoardOutputFormat(KVWriter):
+    """TensorBoard events of a training, one subfolder per stage (:func:`log_stage`): ``FOLDER/encoder/`` and
+    ``FOLDER/train/``, which TensorBoard shows as two runs.
+
+    DORA's stages share one SB3 step axis that starts again at 1 in the CQL stage, so one TensorBoard file's purge
+    at a CQL step would also hide the encoder's events above that step. Apart, each stage is purged on its own
+    axis: a stage's writer opens at its first dump, hiding the events of earlier writers of that stage from its
+    ``purge_steps`` entry on; a stage that logs nothing more (the encoder's, once trained) is left as it is.
+
+    :param folder: the training's log folder
+    :param purge_steps: stage -> the first step it will log again (:func:`relogged_steps`); a stage without an
+        entry hides nothing
+    """
+
+    def __init__(self, folder: str | os.PathLike, purge_steps: Mapping[str, int] | None = None) -> None:
+        self.folder = Path(folder)
+        self.purge_steps = dict(purge_steps or {})
+        self.writers: dict[str, PurgingTensorBoardOutputFormat] = {}
+
+    def write(self, key_values: dict[str, Any], key_excluded: dict[str, tuple[str, ...]], step: int = 0) -> None:
+        stages: dict[str, list[str]] = {}
+        for key in key_values:
+            stages.setdefault(log_stage(key), []).append(key)
+        for stage, keys in stages.items():
+            if stage not in self.writers:
+                self.writers[stage] = PurgingTensorBoardOutputFormat(self.folder / stage, self.purge_steps.get(stage))
+            self.writers[stage].write(
+                {k: key_values[k] for k in keys}, {k: key_excluded.get(k, ()) for k in keys}, step
+            )
+
+    def close(self) -> None:
+        for writer in self.writers.values():
+            writer.close()
+
+
+def resumed_logger(
+    folder: str | os.PathLike, rows: int, formats: list[str], purge_steps: Mapping[str, int] | None = None
+) -> Logger:
     """An SB3 logger that goes on with a training's logs from a checkpoint: ``progress.csv`` is cut back to the
-    ``rows`` rows the checkpoint had written (later ones belong to the steps that will run again), then appended.
+    ``rows`` rows the checkpoint had written (later ones belong to the steps that will run again), then appended;
+    TensorBoard's events go to one subfolder per stage (:class:`StagedTensorBoardOutputFormat`), where the
+    events of the steps that will run again are purged. With ``rows`` 0 and the purge steps of a fresh model it is
+    a fresh training's logger (earlier logs in the folder are replaced).
 
     :param folder: the log folder
     :param rows: rows of ``progress.csv`` to keep (the model's count of dumps)
     :param formats: SB3 output formats (``"csv"``, ``"tensorboard"``, ...)
+    :param purge_steps: the first step of each stage that the training will log again (the model's
+        :func:`relogged_steps`); None hides no TensorBoard event
     :return: the logger
     """
     folder = Path(folder)
@@ -233,7 +338,9 @@ def resumed_logger(folder: str | os.PathLike, rows: int, formats: list[str]) -> 
         lines = csv.read_text().splitlines(keepends=True)
         with written_atomically(csv) as tmp:
             tmp.write_text("".join(lines[: 1 + rows]) if rows > 0 else "")
-    logger = configure(str(folder), [f for f in formats if f != "csv"])
+    logger = configure(str(folder), [f for f in formats if f not in ("csv", "tensorboard")])
     if "csv" in formats:
         logger.output_formats.append(ResumedCSVOutputFormat(csv))
+    if "tensorboard" in formats:
+        logger.output_formats.append(StagedTensorBoardOutputFormat(folder, purge_steps))
     return logger

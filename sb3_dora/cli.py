@@ -1,4 +1,8 @@
-"""The ``sb3-dora`` command line."""
+"""The ``sb3-dora`` command line: argparse, and one call into the package per command (no run logic here).
+
+Why one module of this length: most of it is the argument definitions of the nine commands, which share their
+options (backend, checkpoints, tracking) and so their helper functions.
+"""
 
 from __future__ import annotations
 
@@ -9,9 +13,20 @@ import threading
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from sb3_dora.data.storage import BEHAVIOUR_DESIGNS, STORAGE_FORMATS, DatasetError, checksum
+from sb3_dora.data.storage import (
+    BEHAVIOUR_DESIGNS,
+    STORAGE_FORMATS,
+    DatasetError,
+    checksum,
+    minari_root,
+    resolve_data_folder,
+)
 from sb3_dora.encoders.base import import_encoder
+
+if TYPE_CHECKING:
+    from sb3_dora.tracking import Tracking
 
 #: ``--device``'s help: where the trainings run.
 DEVICE_HELP = (
@@ -108,10 +123,12 @@ def _cmd_collect(args: argparse.Namespace) -> int:
         backend=backend,
         checkpoint=_checkpoint(args),
         design=args.design,
+        namespace=args.namespace,
     )
-    print(
-        f"{len(folders)} task dataset(s) in {Path(args.out).resolve()}: inspect them with `sb3-dora inspect {args.out}`"
-    )
+    family = folders[0].parent
+    # Without --out, the namespace: every command takes it (and minari.load_dataset each task's id under it).
+    where = args.out if args.out is not None else family.relative_to(minari_root()).as_posix()
+    print(f"{len(folders)} task dataset(s) in {family.resolve()}: inspect them with `sb3-dora inspect {where}`")
     return 0
 
 
@@ -122,8 +139,8 @@ def _cmd_inspect(args: argparse.Namespace) -> int:
     MultiTaskDataset(tasks)  # the cross-task checks: one family, distinct indices, same spaces
     first = tasks[0]
     print(
-        f"{Path(args.dir).resolve()}: {first.env_id}, {len(tasks)} task(s), storage {first.meta['storage']}, "
-        f"collected by {first.meta['collection'].get('algorithm', '?')}"
+        f"{resolve_data_folder(args.dir).resolve()}: {first.env_id}, {len(tasks)} task(s), storage "
+        f"{first.meta['storage']}, collected by {first.meta['collection'].get('algorithm', '?')}"
     )
     header = (
         f"{'task':>4} {'log_scale':>9} {'multiplier':>10} {'transitions':>11} {'episodes':>8} "
@@ -147,58 +164,6 @@ def _name_list(text: str) -> list[str]:
     return names
 
 
-def _run_settings(args: argparse.Namespace) -> tuple[Path, dict]:
-    """The run folder's settings: the saved ones, or new ones from --preset / --env (``run`` always resolves)."""
-    from sb3_dora import pipeline
-
-    out = Path(args.out)
-    existing = args.command != "run" and args.preset is None and args.env is None
-    if existing:
-        settings = _saved_settings(args, out)
-    else:
-        settings = pipeline.resolve_settings(
-            args.env, args.preset or "quickstart", args.seeds, args.config, args.methods, args.precision, args.device
-        )
-    if args.command != "report" and args.backend == "local":  # before the folder is made or anything runs
-        pipeline.check_device_here(settings["dora"].get("device"))
-    if existing:
-        return out, settings
-    if args.command == "run":
-        pipeline.check_report_requirements(settings)  # before minutes of work, not after them
-    elif not (out / "data").is_dir():  # a stage of a run that has no data yet: nothing to write run.json for
-        raise ValueError(
-            f"No data in {out / 'data'}: `sb3-dora {args.command}` works on a run's collected data; start the run "
-            f"with `sb3-dora run --out {out} --preset {settings['preset']}` (it collects first)."
-        )
-    return pipeline.prepare_run(out, settings), settings
-
-
-def _saved_settings(args: argparse.Namespace, out: Path) -> dict:
-    """The settings of an existing run folder, with the command line's seeds and methods; other precision or
-    device refused."""
-    from sb3_dora import pipeline
-
-    settings = pipeline.read_settings(out)  # a stage of an existing run (raises if DIR is not one)
-    if args.seeds is not None:
-        settings["seeds"] = args.seeds
-    for key, given, default in (("precision", args.precision, "float32"), ("device", args.device, "auto")):
-        ran = settings["dora"].get(key, default)
-        if given is not None and given != ran:
-            raise ValueError(
-                f"{out} was run with {key} {ran!r}, not {given!r}: leave --{key} out to go on with it, or use "
-                "another --out."
-            )
-    if args.methods is not None:
-        missing = [m for m in args.methods if m not in settings["methods"]]
-        if missing:
-            raise ValueError(
-                f"{out} has not run {', '.join(missing)} (it has {', '.join(settings['methods'])}): add them "
-                f"with `sb3-dora run --out {out} --preset {settings['preset']} --methods {','.join(args.methods)}`."
-            )
-        settings["methods"] = {m: settings["methods"][m] for m in args.methods}
-    return settings
-
-
 def _checkpoint(args: argparse.Namespace) -> dict[str, float]:
     """:return: the checkpoint frequency the command line sets (``every_steps``, ``every_minutes``), if any."""
     given = (
@@ -208,28 +173,67 @@ def _checkpoint(args: argparse.Namespace) -> dict[str, float]:
     return {key: value for key, value in given if value is not None}
 
 
+def _tracking(args: argparse.Namespace) -> Tracking | None:
+    """:return: the W&B settings ``--track`` asks for (group: the run folder's name), or None without it.
+    :raises ValueError: when wandb is missing (before any work), or a W&B option is given without ``--track``"""
+    from sb3_dora import pipeline
+    from sb3_dora.tracking import Tracking
+
+    named = {"project": getattr(args, "wandb_project_name", None), "entity": getattr(args, "wandb_entity", None)}
+    named = {key: value for key, value in named.items() if value is not None}
+    if not getattr(args, "track", False):
+        if named:
+            raise ValueError(
+                "--wandb-project-name and --wandb-entity say where --track sends the metrics: add --track."
+            )
+        return None
+    return pipeline.tracking_of(args.out, Tracking(**named))
+
+
+#: The stages each pipeline command runs.
+COMMAND_STAGES = {
+    "run": ("collect", "train", "evaluate", "report"),
+    "train": ("train",),
+    "evaluate": ("evaluate",),
+    "report": ("report",),
+}
+
+
 def _cmd_run(args: argparse.Namespace) -> int:
     from sb3_dora import pipeline
 
-    backend = _backend(args) if args.command != "report" else None  # a missing Ray fails before any work
-    out, settings = _run_settings(args)
-    if args.command == "report":
-        pipeline.check_report_requirements(settings)
-    progress = not args.no_progress
-    if args.command == "run":
-        pipeline.collect_stage(out, settings, n_jobs=args.n_jobs, progress_bar=progress, backend=backend)
-    runs = [(method, seed) for method in settings["methods"] for seed in settings["seeds"]]
-    checkpoint = _checkpoint(args)
-    stages = {"run": ("train", "evaluate"), "train": ("train",), "evaluate": ("evaluate",)}.get(args.command, ())
-    if stages:
-        pipeline.run_stages(out, settings, stages, backend, progress_bar=progress, checkpoint=checkpoint)
-        for method, seed in runs:
+    stages = COMMAND_STAGES[args.command]
+    track = _tracking(args)  # a missing wandb fails before any work
+    backend = _backend(args) if stages != ("report",) else None  # a missing Ray fails before any work
+    out, settings = pipeline.open_run(
+        args.out,
+        stages,
+        env_id=args.env,
+        preset=args.preset,
+        seeds=args.seeds,
+        config=args.config,
+        methods=args.methods,
+        precision=args.precision,
+        device=args.device,
+        local=getattr(args, "backend", "local") == "local",
+    )
+    report = pipeline.execute(
+        out,
+        settings,
+        stages,
+        backend=backend,
+        n_jobs=getattr(args, "n_jobs", 1),
+        progress_bar=not args.no_progress,
+        checkpoint=_checkpoint(args),
+        track=track,
+    )
+    for method in settings["methods"]:
+        for seed in settings["seeds"]:
             if "train" in stages:
                 print(f"model: {pipeline.model_path(out, method, seed).resolve()}")
             if "evaluate" in stages:
                 print(f"evaluation: {pipeline.eval_paths(out, method, seed)[0].resolve()}")
-    if args.command in ("run", "report"):
-        report = pipeline.report_stage(out, settings)
+    if report is not None:
         print(report.read_text().split("## Encoder diagnostics")[0].rstrip())
         print(f"\nreport: {report.resolve()}\nresults: {(out / 'results.csv').resolve()}")
         print(f"figures: {(out / 'figures').resolve()}\ntraining logs: {(out / 'logs').resolve()}")
@@ -237,7 +241,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
 
 def _cmd_experiment(args: argparse.Namespace) -> int:
-    from sb3_dora import experiments
+    from sb3_dora.pipeline import experiments
 
     if args.list:
         for name, spec in experiments.load_experiments(args.experiments).items():
@@ -245,6 +249,7 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
         return 0
     if args.name is None or args.out is None:
         raise ValueError("name an experiment and a folder: sb3-dora experiment NAME --out DIR (--list shows them)")
+    track = _tracking(args)  # a missing wandb fails before any work
     if args.backend == "local":
         from sb3_dora.pipeline import check_device_here
 
@@ -265,6 +270,7 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
         precision=args.precision,
         checkpoint=_checkpoint(args),
         device=args.device,
+        track=track,
     )
     print(report.read_text().split("The run's full report")[0].rstrip())
     print(f"\n{args.name}: {report.resolve()}\ntable: {report.with_suffix('.csv').resolve()}")
@@ -292,6 +298,21 @@ def _add_encoder_argument(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def _add_track_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--track",
+        action="store_true",
+        help="send each training's metrics to Weights & Biases, one W&B run per method and seed in the group of the "
+        "run folder's name (pip install \"sb3-dora[track]\"; W&B's variables apply, e.g. WANDB_MODE=offline)",
+    )
+    parser.add_argument(
+        "--wandb-project-name", default=None, help="the W&B project (default: $WANDB_PROJECT, else sb3-dora)"
+    )
+    parser.add_argument(
+        "--wandb-entity", default=None, help="the W&B entity, a user or team (default: $WANDB_ENTITY, else W&B's)"
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     """:return: the parser of the ``sb3-dora`` command."""
     parser = argparse.ArgumentParser(prog="sb3-dora", description="DORA offline meta-RL for non-stationary dynamics.")
@@ -300,7 +321,18 @@ def build_parser() -> argparse.ArgumentParser:
 
     collect = commands.add_parser("collect", help="collect one offline dataset per training task with SAC")
     collect.add_argument("--env", required=True, help="env id, e.g. DoraPendulumGravity-v0")
-    collect.add_argument("--out", required=True, help="dataset folder (created; finished tasks are kept)")
+    collect.add_argument(
+        "--out",
+        default=None,
+        help="dataset folder (created; finished tasks are kept); default: the family's Minari namespace in Minari's "
+        "root (MINARI_DATASETS_PATH), e.g. sb3-dora/cheetah-gravity, each task found by minari.load_dataset",
+    )
+    collect.add_argument(
+        "--namespace",
+        default=None,
+        help="the Minari namespace of the datasets' ids (and, without --out, their folder in Minari's root); "
+        "default sb3-dora/<family>",
+    )
     collect.add_argument("--tasks", type=_int_list, default=None, help="train task indices, e.g. 0,1,2 (default all)")
     collect.add_argument("--transitions", type=int, default=None, help="transitions per task (default: the config's)")
     collect.add_argument("--n-jobs", type=int, default=1, help="tasks collected at once (local processes or Ray)")
@@ -387,6 +419,7 @@ def build_parser() -> argparse.ArgumentParser:
             stage.add_argument(
                 "--checkpoint-every-minutes", type=_positive_float, default=None, help="minutes between two checkpoints"
             )
+            _add_track_arguments(stage)
         stage.set_defaults(func=_cmd_run)
 
     experiment = commands.add_parser(
@@ -417,6 +450,7 @@ def build_parser() -> argparse.ArgumentParser:
     experiment.add_argument("--no-progress", action="store_true", help="no progress bars")
     _add_encoder_argument(experiment)
     _add_backend_arguments(experiment)
+    _add_track_arguments(experiment)
     experiment.set_defaults(func=_cmd_experiment)
     return parser
 

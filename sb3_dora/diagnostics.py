@@ -69,8 +69,10 @@ def steps_in_task(trace: pd.DataFrame) -> np.ndarray:
 
 
 def settled(trace: pd.DataFrame, history_len: int) -> np.ndarray:
-    """:return: for each row of a trace, whether its window lies entirely inside the current task (at least
-    ``history_len`` transitions of it: :func:`steps_in_task`)."""
+    """
+    :return: for each row of a trace, whether its window lies entirely inside the current task (at least ``history_len``
+        transitions of it: :func:`steps_in_task`).
+    """
     return steps_in_task(trace) >= history_len
 
 

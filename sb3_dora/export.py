@@ -8,12 +8,18 @@
     OUT/dora/ENV_1/README.md        a model card (Hugging Face's metadata header, as huggingface_sb3 writes it)
 
 so that rl-zoo3's ``enjoy`` replays it (``python -m sb3_dora.zoo enjoy --algo dora --env ENV -f OUT``), and
-:func:`load_exported` reads it back. Uploading the folder to the Hugging Face Hub is not part of this module.
+:func:`load_exported` reads it back.
+
+:func:`push_to_hub` uploads the experiment folder's files to the top of a Hugging Face Hub model repo (as
+huggingface_sb3 lays out a model: the zip and the card at the top, where the Hub shows the card), and
+:func:`load_exported` also takes that repo's id (``USER/NAME``), read through huggingface_hub's cache (and so
+offline with ``HF_HUB_OFFLINE=1`` once downloaded). Both need huggingface_hub (``pip install "sb3-dora[hub]"``).
 """
 
 from __future__ import annotations
 
 import os
+import re
 import shutil
 from pathlib import Path
 from typing import Any
@@ -141,7 +147,7 @@ def model_card(settings: dict[str, Any], method: str, seed: int, episodes: pd.Da
         "```python",
         "from sb3_dora.export import load_exported",
         "",
-        'model = load_exported("THIS_FOLDER")  # reads no pickled code: see sb3_dora.trust',
+        'model = load_exported("THIS_FOLDER")  # or the Hub id USER/NAME; reads no pickled code: see sb3_dora.trust',
         "action, state = model.predict(obs, state=state, episode_start=episode_start, deterministic=True)",
         "```",
         "",
@@ -169,29 +175,203 @@ def model_card(settings: dict[str, Any], method: str, seed: int, episodes: pd.Da
     return "\n".join(lines) + "\n"
 
 
-def load_exported(folder: str | os.PathLike, env_id: str | None = None, **kwargs: Any) -> Any:
+def _export_files(env_id: str) -> dict[str, str]:
+    """:return: the files every exported model has in its experiment folder (and at the top of a Hub repo it was
+    pushed to), each with what it is; ``results.csv`` (the run's evaluation episodes) joins them when the run had
+    been evaluated."""
+    return {f"{env_id}.zip": "the model", f"{env_id}/config.yml": "its settings", "README.md": "the model card"}
+
+
+#: What :func:`load_exported` downloads of a Hub repo: an export's files, not the videos or logs a repo may hold.
+HUB_FILES = ["*.zip", "*/config.yml", "README.md", "results.csv"]
+
+#: A Hub repo id as :func:`push_to_hub` and :func:`load_exported` take it, ``USER/NAME``; huggingface_hub's own
+#: check then refuses the rest of what the Hub does not allow (``--``, ``..``, a name ending in ``.git``).
+_REPO_ID = re.compile(r"[\w.-]+/[\w.-]+")
+
+_EXPORT_COMMAND = "python -m sb3_dora.zoo export --run RUN --method METHOD --seed SEED --out"
+
+
+def _experiments(folder: Path) -> list[tuple[Path, str]]:
+    """The exports a folder holds, each as its experiment folder and env id: an experiment folder
+    (``OUT/dora/ENV_1``) holds its env's; an export's folder (``OUT``), those of its ``dora/ENV_1`` folders; a
+    downloaded Hub repo (an experiment folder's files at its top, :func:`push_to_hub`), each ``ENV.zip`` that has
+    an ``ENV/config.yml`` beside it (rl-zoo3's checkpoints and other zips have none)."""
+    if folder.name.endswith("_1"):
+        return [(folder, folder.name[: -len("_1")])]
+    if (folder / ZOO_ALGO).is_dir():
+        return [(experiment, experiment.name[: -len("_1")]) for experiment in sorted((folder / ZOO_ALGO).glob("*_1"))]
+    return [
+        (folder, zip_file.stem)
+        for zip_file in sorted(folder.glob("*.zip"))
+        if (folder / zip_file.stem / "config.yml").is_file()
+    ]
+
+
+def _hub() -> Any:
+    """:return: the huggingface_hub module. :raises ImportError: without it, saying how to install it."""
+    try:
+        import huggingface_hub
+    except ImportError as error:
+        raise ImportError(
+            'Sharing models through the Hugging Face Hub needs huggingface_hub: pip install "sb3-dora[hub]"'
+        ) from error
+    return huggingface_hub
+
+
+def _repo_id_problem(repo_id: str) -> str | None:
+    """:return: why ``repo_id`` is no Hub repo id ``USER/NAME`` (huggingface_hub's reason where it has one), or
+    None when it is one."""
+    from huggingface_hub.utils import HFValidationError, validate_repo_id
+
+    if not _REPO_ID.fullmatch(repo_id):
+        return "not of the form USER/NAME"
+    try:
+        validate_repo_id(repo_id)
+    except HFValidationError as error:
+        return str(error)
+    return None
+
+
+def _complete_export(folder: Path) -> tuple[Path, str]:
+    """The one exported model a folder holds, checked complete (model, settings and card).
+
+    :return: its experiment folder and env id
+    :raises ValueError: naming what is missing and the command that writes it
+    """
+    if not folder.is_dir():
+        raise ValueError(f"{folder} is no folder: export a model there first with `{_EXPORT_COMMAND} {folder}`.")
+    exports = _experiments(folder)
+    if not exports:
+        raise ValueError(f"{folder} holds no exported model: write one with `{_EXPORT_COMMAND} {folder}`.")
+    if len(exports) > 1:
+        raise ValueError(
+            f"{folder} holds {len(exports)} exported models ({', '.join(env for _, env in exports)}): push one "
+            f"experiment folder, such as {exports[0][0]}."
+        )
+    experiment, env_id = exports[0]
+    missing = [f"{name} ({what})" for name, what in _export_files(env_id).items() if not (experiment / name).is_file()]
+    if missing:
+        out = experiment.parent.parent if experiment.parent.name == ZOO_ALGO else "OUT"
+        raise ValueError(
+            f"{experiment} is an incomplete export: it lacks {', '.join(missing)}. Export the model again with "
+            f"`{_EXPORT_COMMAND} {out}`."
+        )
+    return experiment, env_id
+
+
+def push_to_hub(
+    folder: str | os.PathLike,
+    repo_id: str,
+    *,
+    token: str | None = None,
+    private: bool = False,
+    commit_message: str = "Upload an sb3-dora model",
+) -> str:
+    """Upload a model exported by :func:`export_model` to a Hugging Face Hub model repo, created if missing
+    (``HfApi.create_repo`` then ``upload_folder``, as huggingface_sb3's and rl-zoo3's ``push_to_hub`` do).
+
+    The repo gets the files of the experiment folder at its top, as huggingface_sb3 lays out a model:
+    ``ENV.zip``, ``ENV/config.yml``, ``README.md`` (the card, which the Hub shows and reads the metadata of) and
+    ``results.csv`` when the run had been evaluated; nothing else of the folder goes. The same commit deletes the
+    zips, ``*/config.yml`` and ``results.csv`` an earlier push left in the repo, so that it holds one model, the
+    one :func:`load_exported` then reads from its id; its other files stay.
+
+    :param folder: an export's folder (``OUT`` of ``python -m sb3_dora.zoo export``, holding one model) or its
+        experiment folder (``OUT/dora/ENV_1``)
+    :param repo_id: the model repo, ``USER/NAME`` (or ``ORG/NAME``)
+    :param token: a Hub token with write access (default: huggingface_hub's own, from ``hf auth login`` or
+        ``HF_TOKEN``)
+    :param private: create the repo private (an existing repo keeps its visibility)
+    :param commit_message: the upload's commit message
+    :return: the repo's URL
+    :raises ValueError: before any network call, if the folder holds no complete export (model, settings and card)
+        or ``repo_id`` is no repo id
+    :raises ImportError: without huggingface_hub
+    """
+    experiment, env_id = _complete_export(Path(folder))
+    hub = _hub()
+    problem = _repo_id_problem(repo_id)
+    if problem is not None:
+        raise ValueError(f"{repo_id!r} is no Hub repo id ({problem}): give USER/NAME (or ORG/NAME).")
+    uploaded = [name for name in [*_export_files(env_id), "results.csv"] if (experiment / name).is_file()]
+    api = hub.HfApi(token=token)
+    url = api.create_repo(repo_id=repo_id, repo_type="model", private=private, exist_ok=True)
+    api.upload_folder(
+        repo_id=url.repo_id,
+        repo_type="model",
+        folder_path=experiment,
+        allow_patterns=uploaded,
+        delete_patterns=["*.zip", "*/config.yml", "results.csv"],
+        commit_message=commit_message,
+    )
+    return str(url)
+
+
+def _export_source(source: str | os.PathLike) -> tuple[Path, str]:
+    """The local folder of what :func:`load_exported` was given, and how to name it in messages.
+
+    :return: ``source`` itself when it exists, else the downloaded snapshot of the Hub repo it names
+    :raises ValueError: if it is neither, or the Hub (or, offline, its cache) has no such repo
+    """
+    path = Path(source)
+    if path.exists():
+        return path, str(path)
+    hint = (
+        f"give the folder of an export (`{_EXPORT_COMMAND} DIR`) or the id of a Hub repo it was pushed to "
+        "(`python -m sb3_dora.zoo push --folder DIR --repo-id USER/NAME`)"
+    )
+    if not isinstance(source, str):
+        raise ValueError(f"{source} does not exist: {hint}.")
+    if not _REPO_ID.fullmatch(source):
+        raise ValueError(f"{source} is neither an existing folder nor a Hub repo id (USER/NAME): {hint}.")
+    hub = _hub()
+    problem = _repo_id_problem(source)
+    if problem is not None:
+        raise ValueError(f"{source} is neither an existing folder nor a valid Hub repo id ({problem}): {hint}.")
+    from huggingface_hub.utils import HfHubHTTPError, LocalEntryNotFoundError
+
+    try:
+        # The cache (HF_HUB_CACHE) serves what it holds of the repo's latest commit, and alone with HF_HUB_OFFLINE=1.
+        snapshot = hub.snapshot_download(source, repo_type="model", allow_patterns=HUB_FILES, library_name="sb3-dora")
+    except (HfHubHTTPError, LocalEntryNotFoundError) as error:
+        reason = str(error).strip().splitlines()[0]
+        raise ValueError(
+            f"{source} is no existing folder, and the Hub gave no model repo of that id ({type(error).__name__}: "
+            f"{reason}): {hint}; a private repo needs your token (`hf auth login`, or HF_TOKEN), and offline "
+            "(HF_HUB_OFFLINE=1) only a repo already downloaded loads."
+        ) from error
+    return Path(snapshot), f"{source} (downloaded to {snapshot})"
+
+
+def load_exported(source: str | os.PathLike, env_id: str | None = None, **kwargs: Any) -> Any:
     """Load a model exported by :func:`export_model`, with the class that saved it, reading no pickled code.
 
-    :param folder: the export's folder (``OUT``), or its experiment folder (``OUT/dora/ENV_1``)
+    :param source: the export's folder (``OUT``), its experiment folder (``OUT/dora/ENV_1``), or, when no such
+        folder exists, the id ``USER/NAME`` of a Hub repo :func:`push_to_hub` uploaded it to: that repo is read
+        through huggingface_hub's cache (``snapshot_download``: downloaded once, and read from the cache alone with
+        ``HF_HUB_OFFLINE=1``; a private repo needs your ``hf auth login`` or ``HF_TOKEN``). A ``Path`` is always a
+        folder.
     :param env_id: the env, when ``OUT`` holds exports of several
     :param kwargs: passed to the class's ``load`` (``device=``, ``env=``)
     :return: the model (a :class:`~sb3_dora.DORA` or a :class:`~sb3_dora.PromptDT`)
-    :raises ValueError: if the folder holds no exported model, or several and ``env_id`` is not given
+    :raises ValueError: if the source is neither a folder nor a Hub repo id (or the Hub has no such repo), or it
+        holds no exported model, or several and ``env_id`` is not given
+    :raises ImportError: for a Hub id, without huggingface_hub
     """
     from sb3_dora import DORA, PromptDT
     from sb3_dora.offline import saved_policy_class
 
-    folder = Path(folder)
-    experiments = [folder] if folder.name.endswith("_1") else sorted((folder / ZOO_ALGO).glob("*_1"))
+    folder, name = _export_source(source)
     found = [
         zip_file
-        for experiment in experiments
-        if (zip_file := experiment / f"{experiment.name[: -len('_1')]}.zip").is_file()
-        and (env_id is None or zip_file.stem == env_id)
+        for experiment, env in _experiments(folder)
+        if (zip_file := experiment / f"{env}.zip").is_file() and (env_id is None or env == env_id)
     ]
     if len(found) != 1:
         hint = f"pass env_id= one of {', '.join(p.stem for p in found)}" if found else "give the folder of an export"
-        raise ValueError(f"{folder} holds {len(found)} exported models: {hint} (`python -m sb3_dora.zoo export`).")
+        raise ValueError(f"{name} holds {len(found)} exported models: {hint} (`python -m sb3_dora.zoo export`).")
+    # The same reader for a downloaded repo as for a local folder: its pickled fields go through sb3_dora.trust.
     saved = saved_policy_class(found[0])
     cls = PromptDT if saved is not None and saved[0] == "sb3_dora.promptdt.policies" else DORA
     return cls.load(found[0], **kwargs)

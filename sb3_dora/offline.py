@@ -25,8 +25,8 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback
 from stable_baselines3.common.utils import configure_logger
 from tqdm.auto import tqdm
 
-from sb3_dora.allocator import retain_freed_memory
 from sb3_dora.checkpoint import Checkpointer
+from sb3_dora.kernels.allocator import retain_freed_memory
 from sb3_dora.trust import sb3_custom_objects
 
 SelfOffline = TypeVar("SelfOffline", bound="OfflineAlgorithm")
@@ -200,7 +200,8 @@ class OfflineAlgorithm(BaseAlgorithm):
         return total_timesteps, self._init_callback(callback, progress_bar)
 
     def _retain_freed_memory(self) -> None:
-        """On a CPU, keep the memory each step frees for the next one (:mod:`sb3_dora.allocator`; once a process)."""
+        """On a CPU, keep the memory each step frees for the next one (:mod:`sb3_dora.kernels.allocator`; once per
+        process)."""
         if self.device.type == "cpu":
             retain_freed_memory()
 

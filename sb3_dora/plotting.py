@@ -6,7 +6,7 @@
   non-stationary episode;
 - Fig. 5, :func:`plot_debias`: windows of two behaviour policies in five unseen dynamics
   (:func:`sb3_dora.diagnostics.behaviour_latents`), a marker per policy;
-- the studies' figures (:mod:`sb3_dora.experiments`), :func:`plot_study_curve` (the beta and H ablations) and
+- the studies' figures (:mod:`sb3_dora.pipeline.experiments`), :func:`plot_study_curve` (the beta and H ablations) and
   :func:`plot_study_bars` (the loss ablations, the general OMRL setting).
 
 The windows of Fig. 3 and 4 are those the trained policy met online in the evaluation episodes
@@ -25,7 +25,7 @@ import pandas as pd
 from sb3_dora.atomic import written_atomically
 from sb3_dora.diagnostics import latent_columns
 
-#: The largest |u| of any split: the true parameter is plotted as u / U_MAX, in [-1, 1] like tanh's z.
+#: The largest absolute u of any split: the true parameter is plotted as u / U_MAX, in [-1, 1] like tanh's z.
 U_MAX = 1.8
 
 
@@ -196,7 +196,7 @@ def plot_study_curve(
     """A study's curve (the paper's beta and H ablations): normalised return against the studied value, a line
     per protocol with the std over seeds as error bars, and the paper's values as hollow markers where it has any.
 
-    :param table: from :func:`sb3_dora.experiments.experiment_table`, with the studied value in column ``x``
+    :param table: from :func:`sb3_dora.pipeline.experiments.experiment_table`, with the studied value in column ``x``
     :param path: the PNG to write
     :param title: the figure's title
     :param xlabel: the studied value's name
@@ -226,7 +226,7 @@ def plot_study_bars(table: pd.DataFrame, path: str | os.PathLike, title: str = "
     """A study's bar chart (the paper's ablation bars): a group per protocol, a bar per variant with the std over
     seeds, and the paper's values as black ticks where it has any.
 
-    :param table: from :func:`sb3_dora.experiments.experiment_table`
+    :param table: from :func:`sb3_dora.pipeline.experiments.experiment_table`
     :param path: the PNG to write
     :param title: the figure's title
     :return: the path written

@@ -1,5 +1,6 @@
-"""rl-zoo3 with DORA: ``python -m sb3_dora.zoo train|enjoy [rl-zoo3's arguments] [--preset NAME]``, and
-``python -m sb3_dora.zoo export --run RUN --method M --seed S --out DIR`` (:mod:`sb3_dora.export`).
+"""rl-zoo3 with DORA: ``python -m sb3_dora.zoo train|enjoy [rl-zoo3's arguments] [--preset NAME]``,
+``python -m sb3_dora.zoo export --run RUN --method M --seed S --out DIR`` and
+``python -m sb3_dora.zoo push --folder DIR --repo-id USER/NAME`` (to the Hugging Face Hub; :mod:`sb3_dora.export`).
 
 The module registers ``dora`` in rl-zoo3's algorithms and the env package in Gymnasium's registry, then runs
 rl-zoo3's own ``train`` or ``enjoy`` with the remaining arguments::
@@ -29,6 +30,7 @@ from typing import Any
 import yaml
 
 from sb3_dora.config import default_config_path, load_hyperparams
+from sb3_dora.data.storage import DatasetError, family_namespace, resolve_data_folder
 
 
 def register() -> None:
@@ -105,29 +107,36 @@ def prepare_train_arguments(argv: Sequence[str], workdir: str) -> list[str]:
         merged.write_text(yaml.safe_dump({env_id: entry}, sort_keys=False))
         argv[argv.index(config)] = str(merged)
     dataset = _custom_dataset(argv) or entry.get("dataset")
-    if dataset is None or not Path(dataset).is_dir():
+    try:
+        if dataset is None:
+            raise DatasetError("no dataset")
+        resolve_data_folder(dataset)
+    except DatasetError:
         raise SystemExit(
             f"No offline dataset for {env_id} at {dataset}: collect it with "
             f"`sb3-dora collect --env {env_id} --out {dataset or 'data/' + env_id}`, or point the config's "
-            "`dataset:` (or --hyperparams dataset:\"'DIR'\") at a collected folder."
-        )
+            "`dataset:` (or --hyperparams dataset:\"'DIR'\") at a collected folder or a Minari namespace "
+            f"(`sb3-dora collect --env {env_id}` writes {family_namespace(env_id)})."
+        ) from None
     return argv
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    """Run rl-zoo3's ``train`` or ``enjoy`` with DORA registered.
+    """Run rl-zoo3's ``train`` or ``enjoy`` with DORA registered, or ``export`` / ``push`` a model.
 
-    :param argv: ``["train" | "enjoy", *rl-zoo3 arguments]``, default ``sys.argv[1:]``
+    :param argv: ``["train" | "enjoy", *rl-zoo3 arguments]``, ``["export" | "push", *their arguments]``; default
+        ``sys.argv[1:]``
     """
     argv = list(sys.argv[1:] if argv is None else argv)
-    if not argv or argv[0] not in ("train", "enjoy", "export"):
+    if not argv or argv[0] not in ("train", "enjoy", "export", "push"):
         raise SystemExit(
             "usage: python -m sb3_dora.zoo train|enjoy [rl-zoo3 arguments] [--preset NAME]\n"
-            "       python -m sb3_dora.zoo export --run RUN --method METHOD --seed SEED --out DIR"
+            "       python -m sb3_dora.zoo export --run RUN --method METHOD --seed SEED --out DIR\n"
+            "       python -m sb3_dora.zoo push --folder DIR --repo-id USER/NAME [--private] [--token TOKEN]"
         )
     command, rest = argv[0], argv[1:]
-    if command == "export":
-        _export(rest)
+    if command in ("export", "push"):
+        (_export if command == "export" else _push)(rest)
         return
     register()
     with tempfile.TemporaryDirectory() as workdir:
@@ -162,6 +171,37 @@ def _export(argv: list[str]) -> None:
         raise SystemExit(f"python -m sb3_dora.zoo export: error: {error}") from None
     print(f"exported: {folder.resolve()}")
     print(f"replay: python -m sb3_dora.zoo enjoy --algo dora --env {folder.name[:-2]} -f {args.out} --exp-id 1")
+
+
+def _push(argv: list[str]) -> None:
+    """``push``: an exported model to a Hugging Face Hub model repo (:func:`sb3_dora.export.push_to_hub`)."""
+    from sb3_dora.export import push_to_hub
+
+    parser = argparse.ArgumentParser(prog="python -m sb3_dora.zoo push", description=push_to_hub.__doc__)
+    parser.add_argument("--folder", required=True, help="an export's folder (export's --out) or its dora/ENV_1")
+    parser.add_argument("--repo-id", required=True, help="the Hub model repo, USER/NAME (created if missing)")
+    parser.add_argument("--private", action="store_true", help="create the repo private")
+    parser.add_argument(
+        "--token", default=None, help="a Hub token with write access (default: `hf auth login`'s, or HF_TOKEN)"
+    )
+    args = parser.parse_args(argv)
+    prefix = "python -m sb3_dora.zoo push: error"
+    try:
+        url = push_to_hub(args.folder, args.repo_id, token=args.token, private=args.private)
+    except (ValueError, ImportError) as error:
+        raise SystemExit(f"{prefix}: {error}") from None
+    except OSError as error:
+        from huggingface_hub.utils import HfHubHTTPError, LocalTokenNotFoundError
+
+        if not isinstance(error, (HfHubHTTPError, LocalTokenNotFoundError)):
+            raise
+        # The Hub's refusals (no token, no write access, a name taken): its own words, and how to authenticate.
+        raise SystemExit(
+            f"{prefix}: the Hub refused the upload to {args.repo_id} ({error}). Log in with `hf auth login` (or "
+            "set HF_TOKEN, or pass --token) with a token that may write to that namespace."
+        ) from None
+    print(f"pushed: {url}")
+    print(f'load: sb3_dora.export.load_exported("{args.repo_id}")')
 
 
 if __name__ == "__main__":

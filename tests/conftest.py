@@ -269,3 +269,14 @@ def tiny_config(tmp_path_factory: pytest.TempPathFactory) -> Path:
     path = tmp_path_factory.mktemp("config") / "dora.yml"
     path.write_text(TINY_DORA_YAML)
     return path
+
+
+@pytest.fixture(scope="module")
+def finished_run(tiny_config: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A run folder of the ``tiny`` preset, every stage done (trained, evaluated, reported): one per test module,
+    since tests of a module may change it."""
+    from sb3_dora import pipeline
+
+    out = tmp_path_factory.mktemp("run")
+    pipeline.run(out, preset="tiny", config=tiny_config, n_jobs=1, progress_bar=False)
+    return out

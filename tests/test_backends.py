@@ -157,13 +157,34 @@ def test_a_missing_ray_is_named_before_any_work(
 # ------------------------------------------------------------------------------ a tiny grid, every backend
 
 
+#: TensorBoard's event files, named by their folder (their own names carry the time, the host and the process).
+EVENTS = "tensorboard-events"
+
+
+def _files(folder: Path) -> list[str]:
+    """:return: the files under ``folder``, relative to it, TensorBoard's event files as ``FOLDER/EVENTS``."""
+    names = (p.relative_to(folder) for p in folder.rglob("*") if p.is_file())
+    return sorted(str(n.parent / EVENTS) if n.name.startswith("events.out.tfevents.") else str(n) for n in names)
+
+
+def _scalars(folder: Path) -> dict[str, list[tuple[int, float]]]:
+    """:return: the scalars TensorBoard shows of an event folder, tag -> (step, value)."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    events = EventAccumulator(str(folder)).Reload()
+    return {tag: [(e.step, e.value) for e in events.Scalars(tag)] for tag in events.Tags()["scalars"]}
+
+
 def _same_files(ours: Path, reference: Path) -> None:
     """The run folders hold the same data, models, logs (but wall time) and evaluations."""
-    names = sorted(str(p.relative_to(reference)) for p in reference.rglob("*") if p.is_file())
-    assert names == sorted(str(p.relative_to(ours)) for p in ours.rglob("*") if p.is_file())
+    names = _files(reference)
+    assert names == _files(ours)
     for name in names:
         if name.endswith(".png") or name == "run.json":
             continue  # the figures' bytes carry matplotlib metadata; run.json is compared by the settings check
+        if name.endswith(EVENTS):
+            assert _scalars((ours / name).parent) == _scalars((reference / name).parent), name
+            continue
         if name.startswith("models/") and name.endswith(".zip"):
             a, b = DORA.load(ours / name).policy.state_dict(), DORA.load(reference / name).policy.state_dict()
             assert all(th.equal(a[k], b[k]) for k in b), name

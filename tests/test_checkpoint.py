@@ -8,14 +8,23 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
+import pandas as pd
 import pytest
 import torch as th
 from conftest import TINY_DORA
 from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_dora import DORA, DoraEncoder
-from sb3_dora.checkpoint import Checkpointer, TrainingInterrupted, load_latest, previous_path, resumed_logger
+from sb3_dora.checkpoint import (
+    Checkpointer,
+    TrainingInterrupted,
+    load_latest,
+    previous_path,
+    relogged_steps,
+    resumed_logger,
+)
 from sb3_dora.encoders.corro import TransitionCVAE
 from sb3_dora.learners.dynamics import GaussianEnsemble
 
@@ -205,6 +214,88 @@ def test_resumed_logger_keeps_the_checkpointed_rows(tmp_path: Path) -> None:
     logger.dump(step=0)
     logger.close()
     assert (tmp_path / "progress.csv").read_text() == "a,b\n1,2\n3,4\n7,8\n"
+
+
+def _logging(model: DORA, folder: Path) -> DORA:
+    """``model`` with the pipeline's logger in ``folder``: fresh, or going on from the checkpoint it was loaded from."""
+    model.set_logger(resumed_logger(folder, model._n_dumps, ["csv", "tensorboard"], relogged_steps(model)))
+    return model
+
+
+def _scalars(folder: Path, purge: bool = True) -> dict[str, dict[str, list[tuple[int, float]]]]:
+    """The scalar events of each stage's TensorBoard folder as TensorBoard shows them (purges applied), or all of
+    them as the files hold them (``purge=False``): stage -> tag -> (step, value) in the order read."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    scalars = {}
+    for stage in ("encoder", "train"):
+        events = EventAccumulator(str(folder / stage), purge_orphaned_data=purge).Reload()
+        scalars[stage] = {tag: [(e.step, e.value) for e in events.Scalars(tag)] for tag in events.Tags()["scalars"]}
+    return scalars
+
+
+def test_the_steps_logged_again_start_after_the_last_dump_of_the_stage_that_runs() -> None:
+    def model(**state: object) -> SimpleNamespace:
+        return SimpleNamespace(**{"encoder_steps_done": 24, "encoder_trained": True, "_log_count": 0, **state})
+
+    assert relogged_steps(model(num_timesteps=20)) == {"encoder": 25, "train": 21}
+    # Saved at the last CQL step with sums not dumped: the stage's last dump, at that step, comes after it.
+    assert relogged_steps(model(num_timesteps=30, _log_count=3)) == {"encoder": 25, "train": 30}
+    assert relogged_steps(model(encoder_steps_done=15, encoder_trained=False, num_timesteps=0, _log_count=1)) == {
+        "encoder": 15,
+        "train": 1,
+    }
+    # Prompt-DT: no encoder stage.
+    assert relogged_steps(SimpleNamespace(num_timesteps=7, _log_count=2)) == {"encoder": 1, "train": 7}
+
+
+@pytest.mark.parametrize("stage", ["encoder", "cql"])
+def test_tensorboard_shows_a_resumed_training_as_an_uninterrupted_one(
+    stage: str, random_collected: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    pytest.importorskip("tensorboard")
+    reference = _logging(_model(random_collected), tmp_path / "reference").learn(CQL_STEPS, log_interval=2)
+    reference.logger.close()
+    path, folder = tmp_path / "ckpt.zip", tmp_path / "resumed"
+    model = _logging(_model(random_collected), folder)
+    if stage == "encoder":  # the 18th encoder step fails: checkpoint at step 15, dumps up to 16 written
+        encoder_class = type(model.policy.context_encoder)
+        original, calls = encoder_class.representation_loss, []
+
+        def failing(self, *args):
+            calls.append(1)
+            if len(calls) == 18:
+                raise RuntimeError("simulated crash")
+            return original(self, *args)
+
+        monkeypatch.setattr(encoder_class, "representation_loss", failing)
+        with pytest.raises(RuntimeError, match="simulated crash"):
+            model.learn(CQL_STEPS, log_interval=2, checkpoint_path=path)
+        monkeypatch.setattr(encoder_class, "representation_loss", original)
+    else:  # CQL step 23 fails: checkpoint at step 20, the dump of step 22 written
+        with pytest.raises(RuntimeError, match="simulated crash"):
+            model.learn(CQL_STEPS, log_interval=2, callback=_Crash(at=23), checkpoint_path=path)
+    model.logger.close()
+    resumed, _ = load_latest(path, lambda p: DORA.load(p, device="cpu", dataset=random_collected))
+    assert relogged_steps(resumed) == (
+        {"encoder": 15, "train": 1} if stage == "encoder" else {"encoder": 25, "train": 21}
+    )
+    _logging(resumed, folder).learn(
+        CQL_STEPS - resumed.num_timesteps, log_interval=2, reset_num_timesteps=False, checkpoint_path=path
+    )
+    resumed.logger.close()
+
+    expected = _scalars(tmp_path / "reference")
+    assert expected["encoder"]["encoder/loss"][-1][0] == 24 and expected["train"]["train/critic_loss"][-1][0] == 30
+    # The files hold the steps logged after the checkpoint twice; TensorBoard shows each (tag, step) once, with
+    # the uninterrupted training's values, and none of the other stage's events lost (one folder's purge at CQL
+    # step 21 would have hidden the encoder's steps 22 and 24).
+    repeated = "encoder" if stage == "encoder" else "train"
+    raw = _scalars(folder, purge=False)[repeated]
+    assert all(len(raw[tag]) == len(expected[repeated][tag]) + 1 for tag in expected[repeated])
+    assert _scalars(folder) == expected
+    rows, expected_rows = (pd.read_csv(f / "progress.csv") for f in (folder, tmp_path / "reference"))
+    pd.testing.assert_frame_equal(rows[sorted(rows.columns)], expected_rows[sorted(expected_rows.columns)])
 
 
 #: Trains the tiny DORA in a fresh process: "full" straight through, "interrupt" slowly (the parent sends

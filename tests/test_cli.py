@@ -35,7 +35,7 @@ def test_inspect_fails_with_a_clear_message(
     assert "holds no task dataset" in capsys.readouterr().err
     broken = tmp_path / "broken"
     shutil.copytree(collected, broken)
-    data = broken / "task_01" / "minari" / "main_data.hdf5"
+    data = broken / "task_01" / "data" / "main_data.hdf5"
     data.write_bytes(data.read_bytes()[:1000])
     assert main(["inspect", str(broken)]) == 1
     err = capsys.readouterr().err

@@ -16,7 +16,12 @@ ENV = "DoraPendulumGravity-v0"
 
 def test_zoo_train_then_enjoy(random_collected: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     logs = tmp_path / "logs"
-    params = [f"dataset:'{random_collected}'", "encoder_steps:20", "batch_size:32", "cql_n_actions:2"]
+    params = [
+        f"dataset:'{random_collected}'",
+        "encoder_steps:20",
+        "batch_size:32",
+        "learner_kwargs:dict(cql_n_actions=2)",
+    ]
     argv = ["train", "--env", ENV, "--preset", "quickstart", "-n", "10", "-f", str(logs), "--eval-freq", "-1"]
     main([*argv, "--seed", "0", "--device", "cpu", "-params", *params])
     saved = logs / "dora" / f"{ENV}_1" / f"{ENV}.zip"
@@ -37,7 +42,12 @@ def test_zoo_train_without_dataset_says_how_to_collect(tmp_path: Path) -> None:
 def test_zoo_trained_agent_goes_on_from_a_checkpoint(random_collected: Path, tmp_path: Path) -> None:
     import torch as th
 
-    params = [f"dataset:'{random_collected}'", "encoder_steps:20", "batch_size:32", "cql_n_actions:2"]
+    params = [
+        f"dataset:'{random_collected}'",
+        "encoder_steps:20",
+        "batch_size:32",
+        "learner_kwargs:dict(cql_n_actions=2)",
+    ]
     common = ["--env", ENV, "--preset", "quickstart", "--eval-freq", "-1", "--seed", "0", "--device", "cpu"]
     full, parts = tmp_path / "full", tmp_path / "parts"
     main(["train", *common, "-n", "10", "-f", str(full), "-params", *params])

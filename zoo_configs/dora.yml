@@ -1,10 +1,11 @@
 # DORA (the paper's Table 4), rl-zoo format keyed by env id: the keys are DORA's constructor arguments, plus
-# rl-zoo's n_timesteps (CQL gradient steps) and the offline dataset's folder. rl-zoo3 reads it as it is:
+# rl-zoo's n_timesteps (CQL gradient steps) and the offline dataset's folder; the offline learner's hyperparameters
+# (CQL's for the paper's learner) are its learner_kwargs. rl-zoo3 reads it as it is:
 #   python -m sb3_dora.zoo train --algo dora --env DoraPendulumGravity-v0 --conf-file zoo_configs/dora.yml
 # The paper gives the encoder's budget (2,000,000 steps; 400,000 for Pendulum-gravity) but not the CQL stage's:
 # n_timesteps is OfflineRL-Kit's CQL default (1000 epochs x 1000 steps). It does not give the distortion kernel
 # width alpha nor the moving-average rate lambda either: the values below were chosen by
-# benchmarks/encoder_sweep.py (see benchmarks/RESULTS.md).
+# benchmarks/encoder_sweep.py (see docs/results/encoder_choices.md).
 DoraCheetahGravity-v0: &paper
   n_timesteps: 1000000
   policy: 'MlpPolicy'
@@ -24,9 +25,11 @@ DoraCheetahGravity-v0: &paper
   batch_size: 256
   gamma: 0.99
   tau: 0.005
-  cql_weight: 5.0
-  cql_temperature: 1.0
-  cql_n_actions: 10
+  # The CQL learner's (sb3_dora.learners.CQL): its penalty's weight and temperature, and the actions it samples.
+  learner_kwargs:
+    cql_weight: 5.0
+    cql_temperature: 1.0
+    cql_n_actions: 10
   policy_kwargs:
     net_arch: [256, 256, 256]
 
@@ -69,6 +72,8 @@ DoraPendulumActuator-v0:
 # by key; `per_env: {ENV_ID: {...}}` replaces some for one env only); the encoder baselines share the contextual
 # CQL stage and the evaluation, as the paper's baselines do; dora-edac changes the learner instead. The
 # encoders' own constants are their constructors' defaults (the reference code's): see sb3_dora/encoders/.
+# A method that names another learner takes of the settings' learner_kwargs (the CQL learner's) those its learner
+# has: COMBO the cql_* entries, EDAC none of them (sb3_dora.learners.inherited_learner_kwargs).
 methods:
   dora: {}
   # DORA without the debias loss (the paper's ablation, beta = 0).
@@ -114,7 +119,7 @@ methods:
           n_critics: 50
   # DORA's encoder with COMBO instead of CQL (paper Table 7), OfflineRL-Kit's COMBO defaults: half real, half
   # model rollouts of length 5 (1 for Walker2d) from 50,000 real states every 1000 steps, a 7-member dynamics
-  # ensemble conditioned on z; the conservative term is DORA's CQL weight and sampled actions.
+  # ensemble conditioned on z; the conservative term takes the CQL learner's cql_* entries of the settings.
   dora-combo:
     learner: combo
     learner_kwargs:
@@ -166,7 +171,8 @@ presets:
       n_timesteps: 10000
       encoder_steps: 2000
       batch_size: 128
-      cql_n_actions: 4
+      learner_kwargs:
+        cql_n_actions: 4
       policy_kwargs:
         net_arch: [64, 64]
     # The learners of Table 7 at the quickstart's budget (when --methods names them).
@@ -176,7 +182,7 @@ presets:
           rollout_batch_size: 5000
           dynamics_hidden: [64, 64, 64, 64]
           dynamics_max_epochs: 30
-      # A paper-size Prompt-DT step takes about 0.5 s on one core (benchmarks/RESULTS.md): a quarter of the
+      # A paper-size Prompt-DT step takes 0.2-0.4 s on a 2-core CPU (docs/performance.md): a quarter of the
       # sequences, half the context and 5000 steps keep it to minutes.
       promptdt:
         n_timesteps: 5000
@@ -202,13 +208,14 @@ presets:
       n_timesteps: 15000
       encoder_steps: 10000
       batch_size: 256
-      cql_n_actions: 10
+      learner_kwargs:
+        cql_n_actions: 10
       policy_kwargs:
         net_arch: [128, 128]
     evaluate:
       protocols: [iid, ood, ns50, ns30, ns10]
       n_episodes: 1
-  # The seven-method comparison of benchmarks/RESULTS.md: HalfCheetah-gravity (smooth returns: no
+  # The seven-method comparison of docs/results/comparisons.md: HalfCheetah-gravity (smooth returns: no
   # balance-or-fall), 10 training tasks x 12,000 SAC transitions, 3 seeds, a budget of about an hour on a
   # 2-core CPU. CORRO's CVAE gets 10 epochs (its reference 100 would cost more than its encoder here).
   compare:
@@ -236,7 +243,8 @@ presets:
       n_timesteps: 10000
       encoder_steps: 3000
       batch_size: 128
-      cql_n_actions: 4
+      learner_kwargs:
+        cql_n_actions: 4
       policy_kwargs:
         net_arch: [64, 64]
     evaluate:
@@ -269,7 +277,8 @@ presets:
       n_timesteps: 20000
       encoder_steps: 5000
       batch_size: 128
-      cql_n_actions: 4
+      learner_kwargs:
+        cql_n_actions: 4
       policy_kwargs:
         net_arch: [64, 64]
     evaluate:
@@ -294,7 +303,8 @@ presets:
       n_timesteps: 20000
       encoder_steps: 5000
       batch_size: 256
-      cql_n_actions: 4
+      learner_kwargs:
+        cql_n_actions: 4
       policy_kwargs:
         net_arch: [64, 64]
     curve:
@@ -322,7 +332,8 @@ presets:
       n_timesteps: 10000
       encoder_steps: 5000
       batch_size: 256
-      cql_n_actions: 4
+      learner_kwargs:
+        cql_n_actions: 4
       policy_kwargs:
         net_arch: [64, 64]
     curve:
@@ -346,7 +357,8 @@ presets:
       n_timesteps: 10000
       encoder_steps: 5000
       batch_size: 256
-      cql_n_actions: 4
+      learner_kwargs:
+        cql_n_actions: 4
       policy_kwargs:
         net_arch: [64, 64]
   context-value-mujoco-shared:
@@ -361,7 +373,7 @@ presets:
           net_arch: [64, 64]
   # The seven encoder methods where a context is measured to pay: Pendulum-gravity on the paper's per-task
   # behaviour data at the context-value preset's budget, where the oracle's IQM interval lies above cql's from
-  # 16,000 CQL steps on (benchmarks/context_value.md, where its results are; CORRO's are not complete yet).
+  # 16,000 CQL steps on (docs/results/context_value.md, where its results are; CORRO's are not complete yet).
   benchmark:
     <<: *context_value
     methods:

@@ -21,6 +21,9 @@ shared design is one SAC run, one job. A task is
 written atomically when it is complete; a re-run skips finished tasks and collects the rest. An unfinished task
 writes a checkpoint every N steps or M minutes and on Ctrl-C or SIGTERM (:mod:`sb3_dora.data.sac_checkpoint`),
 and a re-run goes on from it to the data an uninterrupted run gives.
+
+Why one module of this length: both behaviour designs share the recorder, the SAC training loop with its
+checkpoints and the dataset writes; they differ in a few lines each.
 """
 
 from __future__ import annotations
@@ -66,7 +69,10 @@ from sb3_dora.data.storage import (
     DatasetError,
     build_meta,
     describe_differences,
+    family_namespace,
+    minari_root,
     task_dir_name,
+    update_reference_scores,
     write_task_dataset,
 )
 
@@ -262,6 +268,8 @@ def collect_task(
     seed: int,
     hyperparams: dict[str, Any],
     storage: str = "minari",
+    namespace: str | None = None,
+    minari_names: bool = False,
     report: Callable[[int], None] | None = None,
     checkpoint: dict[str, Any] | None = None,
     on_checkpoint: Callable[[Path], None] | None = None,
@@ -279,6 +287,8 @@ def collect_task(
     :param seed: the collection seed (the task's own seed is derived from it)
     :param hyperparams: the env id's entry of the SAC config
     :param storage: ``"minari"`` or ``"npz"``
+    :param namespace: the Minari namespace of the datasets' ids, default the family's
+    :param minari_names: name the task folders ``task-XX-v0`` (``out`` is the namespace's folder in Minari's root)
     :param report: called with the number of new env steps, for progress bars
     :param checkpoint: ``every_steps`` and ``every_minutes`` (None for none), default 10,000 steps or 10 minutes
     :param on_checkpoint: called with the checkpoint's path after each checkpoint is written
@@ -314,7 +324,15 @@ def collect_task(
     meta = build_meta(
         arrays, env_id, env_kwargs, task_info, recorder.observation_space, recorder.action_space, collection
     )
-    folder = write_task_dataset(out, arrays, meta, storage=storage, extra_files={MODEL_FILE: model.save})
+    folder = write_task_dataset(
+        out,
+        arrays,
+        meta,
+        storage=storage,
+        extra_files={MODEL_FILE: model.save},
+        namespace=namespace,
+        minari_names=minari_names,
+    )
     for path in task_checkpoint_files(task):  # only once the dataset is in place
         (Path(out) / path).unlink(missing_ok=True)
     return folder
@@ -328,6 +346,8 @@ def collect_shared(
     seed: int,
     hyperparams: dict[str, Any],
     storage: str = "minari",
+    namespace: str | None = None,
+    minari_names: bool = False,
     report: Callable[[int], None] | None = None,
     checkpoint: dict[str, Any] | None = None,
     on_checkpoint: Callable[[Path], None] | None = None,
@@ -345,6 +365,8 @@ def collect_shared(
     :param seed: the collection seed (the run's own seed and the task draws are derived from it)
     :param hyperparams: the env id's entry of the SAC config
     :param storage: ``"minari"`` or ``"npz"``
+    :param namespace: the Minari namespace of the datasets' ids, default the family's
+    :param minari_names: name the task folders ``task-XX-v0`` (``out`` is the namespace's folder in Minari's root)
     :param report: called with the number of new env steps, for progress bars
     :param checkpoint: ``every_steps`` and ``every_minutes`` (None for none), default 10,000 steps or 10 minutes
     :param on_checkpoint: called with the checkpoint's path after each checkpoint is written
@@ -378,7 +400,7 @@ def collect_shared(
     train_tasks = nonstationary_envs.task_set(env_id, "train")
     folders = []
     for k in tasks:
-        folder = Path(out) / task_dir_name(k)
+        folder = Path(out) / task_dir_name(k, minari_names)
         if not (folder / META_FILE).is_file():  # a rerun after an interruption among the writes
             task_info = {**train_tasks[k].to_dict(), "parameter": nonstationary_envs.parameter_name(env_id)}
             arrays = recorder.recorded(k)
@@ -386,7 +408,15 @@ def collect_shared(
             meta = build_meta(
                 arrays, env_id, env_kwargs, task_info, recorder.observation_space, recorder.action_space, collection
             )
-            folder = write_task_dataset(out, arrays, meta, storage=storage, extra_files={MODEL_FILE: model.save})
+            folder = write_task_dataset(
+                out,
+                arrays,
+                meta,
+                storage=storage,
+                extra_files={MODEL_FILE: model.save},
+                namespace=namespace,
+                minari_names=minari_names,
+            )
         folders.append(folder)
     for path in checkpoint_files(ckpt.relative_to(out)):  # only once every dataset is in place
         (Path(out) / path).unlink(missing_ok=True)
@@ -549,8 +579,8 @@ def _check_finished(
     details = describe_differences(before, _identity(env_id, design, tasks, n, seed, hyperparams))
     if details:
         raise DatasetError(
-            f"{folder} was collected with other settings ({details}): use another --out, or delete {folder} "
-            "to collect it again."
+            f"{folder} was collected with other settings ({details}): collect into another folder (--out) or "
+            f"Minari namespace (--namespace), or delete {folder} to collect it again."
         )
 
 
@@ -566,7 +596,7 @@ def _collect_shared_job(root: Path, kwargs: dict[str, Any], notify: Notify) -> N
 
 def collect(
     env_id: str,
-    out: str | os.PathLike,
+    out: str | os.PathLike | None,
     tasks: Sequence[int] | None = None,
     transitions: int | None = None,
     n_jobs: int = 1,
@@ -578,11 +608,14 @@ def collect(
     backend: Backend | None = None,
     checkpoint: dict[str, Any] | None = None,
     design: str = "per-task",
+    namespace: str | None = None,
 ) -> list[Path]:
     """Collect one offline dataset per training task (``sb3-dora collect``).
 
     :param env_id: a registered family id, e.g. ``"DoraPendulumGravity-v0"``
-    :param out: the dataset folder (created if needed)
+    :param out: the dataset folder (created if needed; its tasks are ``task_XX``), or None for the family's Minari
+        namespace in Minari's root (``MINARI_DATASETS_PATH``; tasks ``task-XX-v0``, each found by
+        ``minari.load_dataset("sb3-dora/<family>/task-XX-v0")``)
     :param tasks: indices of the ``train`` tasks to collect, default all 10
     :param transitions: transitions per task, default the config's ``n_timesteps`` (the paper's budget)
     :param n_jobs: tasks collected in parallel worker processes
@@ -596,6 +629,8 @@ def collect(
         ``every_minutes`` (None for none), default 10,000 steps or 10 minutes; an interrupted task goes on from it
     :param design: the behaviour design (:data:`BEHAVIOUR_DESIGNS`): ``"per-task"``, one SAC run per task (the
         paper's), or ``"shared"``, one SAC run over all ``tasks`` (see the module docstring)
+    :param namespace: the Minari namespace of the datasets' ids (and, without ``out``, their folder in Minari's
+        root), default the family's: ``sb3-dora/cheetah-gravity`` for ``DoraCheetahGravity-v0``
     :return: the folders of all requested tasks (collected now or before)
     :raises ValueError: for bad arguments; :class:`DatasetError` when ``out`` holds other data or other settings'
         checkpoints
@@ -618,10 +653,12 @@ def collect(
     if len(set(tasks)) != len(tasks):
         raise ValueError(f"Task indices repeat in {tasks}.")
 
-    out = Path(out)
+    minari_names = out is None
+    namespace = _checked_namespace(namespace or family_namespace(env_id))
+    out = _namespace_folder(namespace, env_id) if out is None else Path(out)
     out.mkdir(parents=True, exist_ok=True)
     _remove_stale_temporaries(out)
-    folders = {k: out / task_dir_name(k) for k in tasks}
+    folders = {k: out / task_dir_name(k, minari_names) for k in tasks}
     todo = []
     for k, folder in folders.items():
         if (folder / META_FILE).is_file():
@@ -642,6 +679,8 @@ def collect(
         hyperparams=hyperparams,
         storage=storage,
         checkpoint=checkpoint,
+        namespace=namespace,
+        minari_names=minari_names,
     )
     if design == "per-task":
         jobs = [
@@ -651,7 +690,7 @@ def collect(
                 args=({**kwargs, "task": k},),
                 reads=tuple(task_checkpoint_files(k)),
                 # The dataset lands before the checkpoints' removal (removals land last).
-                writes=(*task_checkpoint_files(k), task_dir_name(k)),
+                writes=(*task_checkpoint_files(k), task_dir_name(k, minari_names)),
                 units=n_transitions,
             )
             for k in todo
@@ -664,7 +703,7 @@ def collect(
                 _collect_shared_job,
                 args=({**kwargs, "tasks": tasks},),
                 reads=tuple(shared),
-                writes=(*shared, *(task_dir_name(k) for k in todo)),
+                writes=(*shared, *(task_dir_name(k, minari_names) for k in todo)),
                 units=len(tasks) * n_transitions,
             )
         ]
@@ -680,4 +719,34 @@ def collect(
     checkpoints = out / CHECKPOINT_DIR
     if checkpoints.is_dir() and not any(checkpoints.iterdir()):
         checkpoints.rmdir()
+    update_reference_scores(out)  # the tasks written before this run knew only their own returns
     return list(folders.values())
+
+
+def _checked_namespace(namespace: str) -> str:
+    """:return: the namespace, if Minari accepts it (letters, digits, ``-``, ``_``, parts joined by ``/``)
+    :raises ValueError: otherwise"""
+    from minari.namespace import validate_namespace
+
+    try:
+        validate_namespace(namespace)
+    except ValueError as error:
+        raise ValueError(
+            f"Invalid Minari namespace {namespace!r} ({error}): use for example 'sb3-dora/my-family'."
+        ) from None
+    return namespace
+
+
+def _namespace_folder(namespace: str, env_id: str) -> Path:
+    """:return: the folder of a namespace in Minari's root, created with its ``namespace_metadata.json`` (which
+    ``minari list local`` and :func:`minari.namespace.list_local_namespaces` read) if it has none"""
+    from minari.namespace import NAMESPACE_METADATA_FILENAME, create_namespace
+
+    folder = minari_root() / namespace
+    if not (folder / NAMESPACE_METADATA_FILENAME).is_file():
+        create_namespace(
+            namespace,
+            description=f"sb3-dora: one offline dataset per training task of {env_id}, collected with SAC.",
+            env_id=env_id,
+        )
+    return folder

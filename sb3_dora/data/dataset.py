@@ -10,27 +10,34 @@ from __future__ import annotations
 
 import os
 from collections.abc import Sequence
-from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 
 import nonstationary_envs
-from sb3_dora.data.storage import DatasetError, TaskDataset, build_meta, episode_bounds, load_task_dataset
+from sb3_dora.data.storage import (
+    DatasetError,
+    TaskDataset,
+    build_meta,
+    episode_bounds,
+    load_task_dataset,
+    resolve_data_folder,
+    task_folders,
+)
 
 
 def load_task_datasets(path: str | os.PathLike) -> list[TaskDataset]:
-    """Load every ``task_*`` folder of a collected dataset directory, each validated.
+    """Load every task folder of a collected family (``task_XX``, or ``task-XX-v0`` in a Minari namespace), each
+    validated.
 
-    :param path: the folder written by ``sb3-dora collect``
+    :param path: the folder written by ``sb3-dora collect --out``, or a family's Minari namespace in Minari's root
+        (``"sb3-dora/cheetah-gravity"``, written by ``sb3-dora collect`` without ``--out``)
     :return: the task datasets, ordered by task index
-    :raises DatasetError: if the folder is missing, holds no task, or a task is invalid
+    :raises DatasetError: if the folder or namespace is missing, holds no task, or a task is invalid
     """
-    path = Path(path)
-    if not path.is_dir():
-        raise DatasetError(f"{path} is not a folder: collect data first with `sb3-dora collect --out {path} ...`.")
-    folders = sorted(p for p in path.iterdir() if p.is_dir() and p.name.startswith("task_"))
+    path = resolve_data_folder(path)
+    folders = task_folders(path)
     if not folders:
         raise DatasetError(
             f"{path} holds no task dataset (task_XX folders): collect data first with `sb3-dora collect --out {path}`."
@@ -121,9 +128,9 @@ class MultiTaskDataset:
 
     @classmethod
     def load(cls, path: str | os.PathLike, history_len: int = 8, observe_task: bool = False) -> MultiTaskDataset:
-        """Load a folder written by ``sb3-dora collect``.
+        """Load a family written by ``sb3-dora collect``.
 
-        :param path: the dataset folder
+        :param path: the dataset folder, or the family's Minari namespace (``"sb3-dora/cheetah-gravity"``)
         :param history_len: ``H``
         :param observe_task: append the task parameter ``u`` to the observations (the oracle's input)
         :return: the validated multi-task dataset

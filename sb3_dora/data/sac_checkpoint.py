@@ -1,7 +1,8 @@
 """Checkpoints of one collection task: SAC, its replay buffer, the env and every random state in one zip.
 
-A task of the paper's collection is 200,000 SAC steps, more than an hour of one CPU core (benchmarks/RESULTS.md,
-"Collection throughput"); without a checkpoint an interruption lost all of it. A checkpoint here holds what the
+A task of the paper's collection is 200,000 SAC steps, about 40 minutes of one core of this project's CPU at the
+rates of ``docs/performance.md`` ("Environments and collection"); without a checkpoint an interruption lost all
+of it. A checkpoint here holds what the
 rest of the run depends on, so that a resumed task gives the data an uninterrupted one gives, bit for bit:
 
 - ``model.zip``: SAC's own save (weights, optimizers, the entropy coefficient, the step and episode counters, the
@@ -53,8 +54,10 @@ _SETTINGS = "settings.json"
 
 
 def task_checkpoint_path(out: str | os.PathLike, task: int) -> Path:
-    """:return: where an unfinished collection task keeps its checkpoint (``checkpoints/task_XX.zip``, and the
-    previous one beside it)."""
+    """
+    :return: where an unfinished collection task keeps its checkpoint (``checkpoints/task_XX.zip``, and the previous one
+        beside it).
+    """
     return Path(out) / CHECKPOINT_DIR / f"{task_dir_name(task)}.zip"
 
 
@@ -161,8 +164,10 @@ def load_task_state(path: str | os.PathLike, device: str = "auto", trusted: bool
 
 
 def read_task_settings(path: str | os.PathLike) -> dict[str, Any] | None:
-    """:return: the settings a checkpoint was written with, or None when the file is absent or unreadable (a
-    damaged checkpoint is skipped when the task resumes)."""
+    """
+    :return: the settings a checkpoint was written with, or None when the file is absent or unreadable (a damaged
+        checkpoint is skipped when the task resumes).
+    """
     try:
         with zipfile.ZipFile(path) as archive:
             return json.loads(archive.read(_SETTINGS))

@@ -5,19 +5,36 @@ A task's dataset is a folder::
     task_03/
         meta.json          env id and kwargs, task (index, u, m), spaces, collection algorithm, its
                            hyperparameters and seed, episode returns and lengths, the arrays' checksum
-        minari/            a Minari dataset (``minari.MinariDataset("task_03/minari")`` reads it), or
+        data/              a Minari dataset (``minari.MinariDataset("task_03/data")`` reads it), or
         transitions.npz    the same arrays in one uncompressed npz (read with ``allow_pickle=False``)
         sac_model.zip      the behaviour policy, when the data came from ``sb3-dora collect``
 
-The folder is written under a temporary name and renamed into place (atomic on POSIX), so a folder named
-``task_XX`` is always complete: an interrupted write leaves a temporary folder, never a partial dataset.
+A family's tasks sit side by side in one folder, in one of two layouts:
+
+- a plain folder (``sb3-dora collect --out DIR``, a run's ``data/``): ``DIR/task_00``, ``DIR/task_01``, ...;
+- a Minari namespace in Minari's root (``MINARI_DATASETS_PATH``, default ``~/.minari/datasets``; ``sb3-dora
+  collect`` without ``--out``): ``ROOT/sb3-dora/cheetah-gravity/task-03-v0``, so that
+  ``minari.load_dataset("sb3-dora/cheetah-gravity/task-03-v0")`` and ``minari list local`` find every task.
+
+Either way each task's Minari dataset has the id ``NAMESPACE/task-XX-v0``, the task's env as ``env_spec`` (so
+``recover_environment()`` makes it), the family's non-stationary test env (a task change every 50 steps) as
+``eval_env_spec``, and the normalised score's range as ``ref_min_score`` / ``ref_max_score``. Data written by
+earlier versions (a ``minari/`` sub-folder) still load.
+
+The folder is written under a temporary name and renamed into place (atomic on POSIX), so a task folder is always
+complete: an interrupted write leaves a temporary folder, never a partial dataset.
+
+Why one module of this length: the on-disk format, its validation and the Minari metadata are one contract
+read and written in one place.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
+import re
 import shutil
 import uuid
 from collections.abc import Callable
@@ -27,6 +44,7 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
+from minari.serialization import deserialize_space, serialize_space
 
 #: Version of the on-disk layout, checked on load.
 FORMAT_VERSION = 1
@@ -34,7 +52,14 @@ FORMAT_VERSION = 1
 STORAGE_FORMATS = ("minari", "npz")
 META_FILE = "meta.json"
 NPZ_FILE = "transitions.npz"
-MINARI_DIR = "minari"
+#: The Minari dataset's sub-folder of a task folder (Minari's own name for it, so that a task folder in Minari's root
+#: is a Minari dataset); data of earlier versions have it as ``minari/``.
+MINARI_DIR = "data"
+LEGACY_MINARI_DIR = "minari"
+#: The first part of every Minari namespace this package writes: ``sb3-dora/<family>``.
+NAMESPACE_ROOT = "sb3-dora"
+#: The test env recorded as each dataset's ``eval_env_spec``: the non-stationary split, a task change every 50 steps.
+EVAL_CHANGE_EVERY = 50
 MODEL_FILE = "sac_model.zip"
 #: The behaviour designs of collected data (:mod:`sb3_dora.data.collect`): ``per-task``, one SAC run per task (the
 #: paper's, the default), or ``shared``, one SAC run over all the tasks. A task's ``meta.json`` records it under
@@ -49,41 +74,95 @@ class DatasetError(ValueError):
 
 
 def describe_differences(before: dict[str, Any], now: dict[str, Any]) -> str:
-    """:return: the settings that differ, ``"key: old there, new now; ..."`` (empty when none do), for the messages
-    that refuse to mix data or resume from a checkpoint collected otherwise."""
+    """
+    :return: the settings that differ, ``"key: old there, new now; ..."`` (empty when none do), for the messages that
+        refuse to mix data or resume from a checkpoint collected otherwise.
+    """
     keys = [*now, *(key for key in before if key not in now)]
     return "; ".join(
         f"{key}: {before.get(key)!r} there, {now.get(key)!r} now" for key in keys if before.get(key) != now.get(key)
     )
 
 
-def task_dir_name(index: int) -> str:
-    """:return: the folder name of a task's dataset, ``task_XX``."""
-    return f"task_{index:02d}"
+def task_dir_name(index: int, minari_names: bool = False) -> str:
+    """
+    :return: the folder name of a task's dataset: ``task_XX`` in a plain folder, ``task-XX-v0`` (the last part of its
+        Minari id) in a Minari namespace
+    """
+    return f"task-{index:02d}-v0" if minari_names else f"task_{index:02d}"
+
+
+_TASK_DIR = re.compile(r"task_(\d+)|task-(\d+)-v\d+")
+
+
+def task_folders(path: str | os.PathLike) -> list[Path]:
+    """:return: the task folders of a family's folder (either layout), in name order"""
+    return sorted(p for p in Path(path).iterdir() if p.is_dir() and _TASK_DIR.fullmatch(p.name))
+
+
+def family_namespace(env_id: str) -> str:
+    """The Minari namespace of a family's datasets: ``sb3-dora/`` and the id in kebab case without ``Dora`` and its
+    version (``DoraCheetahGravity-v0`` -> ``sb3-dora/cheetah-gravity``).
+
+    :param env_id: a registered family id
+    :return: the namespace
+    """
+    name = re.sub(r"-v\d+$", "", env_id.rsplit(":", 1)[-1]).removeprefix("Dora")
+    return f"{NAMESPACE_ROOT}/" + re.sub(r"(?<=[a-z0-9])(?=[A-Z])", "-", name).lower()
+
+
+def minari_dataset_id(namespace: str, index: int) -> str:
+    """:return: the Minari id of one task's dataset, ``NAMESPACE/task-XX-v0``"""
+    return f"{namespace}/{task_dir_name(index, minari_names=True)}"
+
+
+def minari_root() -> Path:
+    """:return: Minari's local root of datasets (``MINARI_DATASETS_PATH``, default ``~/.minari/datasets``)"""
+    from minari.storage import get_dataset_path
+
+    return get_dataset_path()
+
+
+def resolve_data_folder(source: str | os.PathLike) -> Path:
+    """The folder of a family's datasets given as a folder or as a Minari namespace in Minari's root.
+
+    An existing folder wins over a namespace of the same name.
+
+    :param source: a folder written by ``sb3-dora collect --out``, or a namespace such as
+        ``"sb3-dora/cheetah-gravity"`` (written by ``sb3-dora collect`` without ``--out``)
+    :return: the folder
+    :raises DatasetError: if it is neither
+    """
+    path = Path(source)
+    if path.is_dir():
+        return path
+    text = str(source)
+    if not text.startswith((".", "/", "~")) and re.fullmatch(r"[-\w]+(/[-\w]+)+", text):
+        folder = minari_root() / text
+        if folder.is_dir():
+            return folder
+        raise DatasetError(
+            f"{text} is neither a folder nor a Minari namespace in {minari_root()} (MINARI_DATASETS_PATH): collect "
+            "it with `sb3-dora collect --env ENV` (into Minari's root), or pass a folder of `sb3-dora collect --out`."
+        )
+    raise DatasetError(f"{path} is not a folder: collect data first with `sb3-dora collect --out {path} ...`.")
 
 
 def space_to_dict(space: gym.Space) -> dict[str, Any]:
-    """Describe a Box space in JSON-compatible form.
+    """Describe a Box space in JSON-compatible form (Minari's serialisation: type, dtype, shape, low, high).
 
     :param space: a ``gymnasium.spaces.Box``
-    :return: its type, shape, dtype, low and high
+    :return: its description
     :raises DatasetError: for any other kind of space
     """
     if not isinstance(space, gym.spaces.Box):
         raise DatasetError(f"Only Box spaces are supported by the offline datasets, got {space}.")
-    return {
-        "type": "Box",
-        "shape": list(space.shape),
-        "dtype": str(space.dtype),
-        "low": space.low.tolist(),
-        "high": space.high.tolist(),
-    }
+    return serialize_space(space, to_string=False)
 
 
 def space_from_dict(spec: dict[str, Any]) -> gym.spaces.Box:
-    """:return: the Box space described by :func:`space_to_dict`."""
-    dtype = np.dtype(spec["dtype"])
-    return gym.spaces.Box(low=np.array(spec["low"], dtype=dtype), high=np.array(spec["high"], dtype=dtype), dtype=dtype)
+    """:return: the Box space described by :func:`space_to_dict` (Minari's deserialisation)"""
+    return deserialize_space(spec)
 
 
 def checksum(arrays: dict[str, np.ndarray]) -> str:
@@ -206,6 +285,25 @@ def build_meta(
     }
 
 
+def env_spec(env_id: str, **kwargs: Any) -> gym.envs.registration.EnvSpec:
+    """The registered spec of a family with some of its ``gymnasium.make`` keyword arguments fixed.
+
+    :param env_id: a registered family id
+    :param kwargs: keyword arguments that join the registration's (``split``, ``task``, ``change_every``)
+    :return: the spec (``gymnasium.make(spec)`` makes that env)
+    :raises DatasetError: if the spec cannot be written as JSON (Minari stores it so)
+    """
+    import nonstationary_envs  # noqa: F401  (registers the families)
+
+    spec = gym.spec(env_id)
+    spec = dataclasses.replace(spec, kwargs={**spec.kwargs, **kwargs})
+    try:
+        spec.to_json()
+    except (TypeError, ValueError) as error:
+        raise DatasetError(f"The env spec of {env_id} with {kwargs} cannot be stored as JSON: {error}.") from None
+    return spec
+
+
 def _write_minari(folder: Path, arrays: dict[str, np.ndarray], meta: dict[str, Any]) -> None:
     import minari
     from minari.data_collector.episode_buffer import EpisodeBuffer
@@ -215,6 +313,7 @@ def _write_minari(folder: Path, arrays: dict[str, np.ndarray], meta: dict[str, A
         folder.resolve(),
         observation_space=space_from_dict(meta["observation_space"]),
         action_space=space_from_dict(meta["action_space"]),
+        env_spec=env_spec(meta["env_id"], **meta["env_kwargs"]),
         data_format="hdf5",
     )
     episodes = []
@@ -232,14 +331,60 @@ def _write_minari(folder: Path, arrays: dict[str, np.ndarray], meta: dict[str, A
             )
         )
     storage.update_episodes(episodes)
-    family = meta["env_id"].removeprefix("Dora").removesuffix("-v0").lower()
+    collection = meta["collection"]
+    eval_spec = env_spec(meta["env_id"], split="nonstationary", change_every=EVAL_CHANGE_EVERY)
     storage.update_metadata(
         {
-            "dataset_id": f"sb3-dora/{family}-task{meta['task']['index']:02d}-v0",
-            "algorithm_name": str(meta["collection"].get("algorithm", "")),
+            "dataset_id": meta["dataset_id"],
+            "algorithm_name": str(collection.get("algorithm", "")),
             "minari_version": minari.__version__,
+            "eval_env_spec": eval_spec.to_json(),
+            # Until the family's other tasks are in, the range is this task's own (update_reference_scores).
+            **reference_scores([meta]),
+            # What the data's identity is made of beyond the env: the task and how its behaviour was collected.
+            "task": meta["task"],
+            "behaviour_design": str(collection.get("design", "per-task")),
+            "collection": collection,
         }
     )
+
+
+def reference_scores(metas: list[dict[str, Any]]) -> dict[str, float]:
+    """The normalised score's range over some tasks' data: the lowest and highest finished-episode return.
+
+    :param metas: the tasks' metadata
+    :return: ``ref_min_score`` and ``ref_max_score`` (none without a finished episode)
+    """
+    returns = [r for meta in metas for r in meta["episode_returns"]]
+    return {"ref_min_score": float(min(returns)), "ref_max_score": float(max(returns))} if returns else {}
+
+
+def update_reference_scores(folder: str | os.PathLike) -> None:
+    """Write the range of the normalised score over all the tasks of a family's folder into each task's Minari
+    metadata (``ref_min_score``, ``ref_max_score``), as the range that :meth:`MultiTaskDataset.return_range`
+    gives; called after each collection, since a task written earlier knew only its own returns.
+
+    :param folder: the family's folder (either layout)
+    """
+    from minari.dataset.minari_storage import METADATA_FILE_NAME
+
+    from sb3_dora.atomic import written_atomically
+
+    tasks = [
+        (task, json.loads((task / META_FILE).read_text()))
+        for task in task_folders(folder)
+        if (task / META_FILE).is_file()
+    ]
+    scores = reference_scores([meta for _, meta in tasks])
+    for task, _ in tasks:
+        path = task / MINARI_DIR / METADATA_FILE_NAME
+        if not path.is_file():  # npz storage, or data of an earlier version
+            continue
+        metadata = json.loads(path.read_text())
+        if all(metadata.get(key) == value for key, value in scores.items()):
+            continue
+        with written_atomically(path) as tmp:
+            tmp.write_text(json.dumps({**metadata, **scores}))
 
 
 def _read_minari(folder: Path) -> dict[str, np.ndarray]:
@@ -264,8 +409,10 @@ def write_task_dataset(
     meta: dict[str, Any],
     storage: str = "minari",
     extra_files: dict[str, Callable[[Path], Any]] | None = None,
+    namespace: str | None = None,
+    minari_names: bool = False,
 ) -> Path:
-    """Write one task's dataset atomically as ``out_dir/task_XX``.
+    """Write one task's dataset atomically as ``out_dir/task_XX`` (or ``out_dir/task-XX-v0``).
 
     :param out_dir: the multi-task dataset folder
     :param arrays: the per-transition arrays
@@ -273,14 +420,20 @@ def write_task_dataset(
     :param storage: ``"minari"`` or ``"npz"``
     :param extra_files: more files of the task's folder: name -> a function that writes it to the path it is
         given (e.g. ``{"sac_model.zip": model.save}``)
+    :param namespace: the Minari namespace of the dataset's id (``NAMESPACE/task-XX-v0``), default the family's
+        (:func:`family_namespace`)
+    :param minari_names: name the folder by the last part of its Minari id (``out_dir`` is the namespace's folder
+        in Minari's root)
     :return: the task's folder
     :raises DatasetError: for an unknown storage, invalid arrays, or a task folder that already exists
     """
     if storage not in STORAGE_FORMATS:
         raise DatasetError(f"Unknown storage {storage!r}: the allowed storages are {', '.join(STORAGE_FORMATS)}.")
     validate_arrays(arrays, meta, where=f"task {meta['task']['index']}")
+    index = int(meta["task"]["index"])
+    meta = {**meta, "dataset_id": minari_dataset_id(namespace or family_namespace(meta["env_id"]), index)}
     out_dir = Path(out_dir)
-    final = out_dir / task_dir_name(int(meta["task"]["index"]))
+    final = out_dir / task_dir_name(index, minari_names)
     if final.exists():
         raise DatasetError(f"{final} already exists: remove it to collect this task again.")
     tmp = out_dir / f".tmp-{final.name}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
@@ -366,7 +519,10 @@ def load_task_dataset(folder: str | os.PathLike) -> TaskDataset:
     storage = meta.get("storage")
     if storage not in STORAGE_FORMATS:
         raise DatasetError(f"{meta_path}: unknown storage {storage!r}, expected one of {STORAGE_FORMATS}.")
-    data_path = folder / (NPZ_FILE if storage == "npz" else MINARI_DIR)
+    data_path = folder / NPZ_FILE
+    if storage != "npz":
+        legacy = folder / LEGACY_MINARI_DIR
+        data_path = legacy if legacy.is_dir() and not (folder / MINARI_DIR).exists() else folder / MINARI_DIR
     if not data_path.exists():
         raise DatasetError(f"{data_path} is missing: the dataset in {folder} is incomplete; collect it again.")
     try:

@@ -8,6 +8,10 @@ Training is offline and in two stages (paper, Algorithm 1):
    ``z_{t+1}`` (window ending at ``s_{t+1}``) in one batched pass, and ``total_timesteps`` gradient steps of
    the offline learner train the actor on ``[s, z]`` and the critics on ``[s, z, a]``: contextual CQL by
    default (the paper's), each learner one module of :mod:`sb3_dora.learners` (``DORA(learner=...)``).
+
+Why one module of this length: the class is SB3's contract (constructor, ``learn``, ``save``/``load``, the
+checkpoints' state) for both stages, plus the translation of earlier argument forms; its maths lives in the
+encoders and the learners.
 """
 
 from __future__ import annotations
@@ -16,8 +20,9 @@ import inspect
 import io
 import math
 import os
-from collections.abc import Callable, Iterable
-from contextlib import nullcontext
+import warnings
+from collections.abc import Callable, Iterable, Mapping
+from contextlib import AbstractContextManager, nullcontext
 from pathlib import Path
 from typing import Any, ClassVar, TypeVar
 
@@ -34,9 +39,9 @@ from sb3_dora.data.dataset import MultiTaskDataset
 from sb3_dora.dora.policies import DoraPolicy, DoraState
 from sb3_dora.encoders.base import resolve_encoder_class
 from sb3_dora.encoders.dora import DoraEncoder
-from sb3_dora.learners import Batch, make_learner
+from sb3_dora.kernels.optim import fused_adam
+from sb3_dora.learners import MOVED_LEARNER_ARGUMENTS, Batch, make_learner, upgrade_learner_arguments
 from sb3_dora.offline import OfflineAlgorithm, check_precision, upload
-from sb3_dora.optim import fused_adam
 
 SelfDORA = TypeVar("SelfDORA", bound="DORA")
 
@@ -48,6 +53,21 @@ AUTHORS_BUFFER_START = 20_000
 
 class DORA(OfflineAlgorithm):
     """DORA, trained offline from one dataset per training task.
+
+    Where the hyperparameters live: the representation loss's (``beta``, ``distortion_alpha``, ``ema_lambda``,
+    ``latent_std``) are DORA's own arguments, the paper's names as the configs write them (the ``dora-nodebias``
+    method is ``beta: 0.0``), and DORA hands them to its encoder when that is a
+    :class:`~sb3_dora.encoders.DoraEncoder` (or a subclass); ``context_encoder_kwargs`` does not hold them. They
+    are not kept in ``context_encoder_kwargs`` because a config's shared settings reach every method, and the
+    baselines' encoders (ESCP, FOCAL, CORRO, none) take none of them: as DORA's arguments they reach only the
+    encoder that has them. The offline learner's hyperparameters are its ``learner_kwargs``, CQL's included
+    (``cql_weight``, ``cql_temperature``, ``cql_n_actions``, ``authors_cql_logsumexp``): a learner is built from
+    them alone, and uses of DORA only what :class:`~sb3_dora.learners.base.LearnerHost` names.
+
+    Earlier forms still load and train on: a zip saved when CQL's four were DORA's attributes is translated on
+    :meth:`load`; DORA still takes ``cql_*=...`` and ``context_encoder_kwargs`` holding ``beta``, ``alpha``,
+    ``ema_lambda`` or ``latent_std``, with a ``DeprecationWarning``, and refuses a value given in both places that
+    differs; :func:`upgrade_dora_arguments` does the same for a dict of arguments (a config, a run's settings).
 
     :param policy: ``"MlpPolicy"`` or a :class:`DoraPolicy` subclass
     :param env: optional: only its spaces are used (they must match the dataset's), and it is the default env of
@@ -70,9 +90,9 @@ class DORA(OfflineAlgorithm):
     :param batch_size: transitions per CQL step (256)
     :param gamma: discount factor (0.99)
     :param tau: soft update rate of the target critics (0.005)
-    :param cql_weight: weight of the CQL penalty (5.0)
-    :param cql_temperature: temperature of its logsumexp (1.0)
-    :param cql_n_actions: actions sampled per state and per kind (random, pi(s), pi(s')) (10)
+    :param cql_weight: deprecated, CQL's: ``learner_kwargs=dict(cql_weight=...)`` (:class:`~sb3_dora.learners.CQL`)
+    :param cql_temperature: deprecated, CQL's: ``learner_kwargs=dict(cql_temperature=...)``
+    :param cql_n_actions: deprecated, CQL's: ``learner_kwargs=dict(cql_n_actions=...)``
     :param target_entropy: target of the automatic entropy coefficient, ``"auto"`` for ``-|A|``
     :param critic_task_mean_noise: the authors' code variant (off by default, None): condition the critics on
         the per-task mean ``z`` plus Gaussian noise of this standard deviation (authors: 0.005) instead of the
@@ -83,17 +103,16 @@ class DORA(OfflineAlgorithm):
         are drawn uniformly from the first ``20,000 + k`` transitions of
         :meth:`~sb3_dora.data.MultiTaskDataset.replay_order` (whole episodes, round-robin over the tasks): their
         encoder buffer starts with 20,000 transitions and receives one more per update
-    :param authors_cql_logsumexp: the authors' code variant (off by default), inherited from a bug of
-        OfflineRL-Kit as they ran it: the CQL logsumexp runs over the 3 kinds of sampled action (random, pi(s),
-        pi(s')) for each sample index, then averages, instead of over all ``3 * cql_n_actions`` actions
+    :param authors_cql_logsumexp: deprecated, CQL's: ``learner_kwargs=dict(authors_cql_logsumexp=True)``
     :param checkpoint_every_steps: with ``learn(checkpoint_path=...)``, gradient steps between two checkpoints
         (None: none by count)
     :param checkpoint_every_minutes: with ``learn(checkpoint_path=...)``, minutes between two checkpoints
         (None: none by time)
     :param learner: the offline learner of stage 2, a name of :data:`sb3_dora.learners.LEARNERS`: ``"cql"``
         (the paper's, default), ``"edac"`` or ``"combo"`` (its Table 7)
-    :param learner_kwargs: the learner's own hyperparameters (CQL has none beyond this class's ``cql_*``; see
-        :class:`~sb3_dora.learners.EDAC` and :class:`~sb3_dora.learners.COMBO`)
+    :param learner_kwargs: the learner's own hyperparameters: see :class:`~sb3_dora.learners.CQL` (``cql_weight``,
+        ``cql_temperature``, ``cql_n_actions``, ``authors_cql_logsumexp``), :class:`~sb3_dora.learners.EDAC` and
+        :class:`~sb3_dora.learners.COMBO`
     :param precision: ``"float32"`` or ``"bfloat16"``: mixed precision of both training stages on CPU and CUDA
         (``torch.autocast``): the matmul-heavy forward passes (and so their backward passes) in bfloat16; the
         master weights, optimizer states, losses, logsumexp, log-probabilities, task means and targets in
@@ -102,12 +121,12 @@ class DORA(OfflineAlgorithm):
         below compute capability 8.0) is emulated and slower: a ``UserWarning`` says so.
     :param torch_compile: ``torch.compile`` the critics' forward passes in the CQL stage, where it spends most of
         its time (fused elementwise kernels around the matmuls; compiling costs tens of seconds at the first
-        steps, see benchmarks/RESULTS.md for when it pays). Prediction is never compiled.
+        steps, see docs/performance.md for when it pays). Prediction is never compiled.
     :param observe_task: train and act on observations with the true task parameter ``u`` appended (the
         ``oracle`` reference row, with ``latent_dim=0`` and :class:`~sb3_dora.encoders.NoContextEncoder`): the
         dataset's observations get their task's ``u``, and evaluation makes its envs with ``observe_task=True``
     :param policy_kwargs: keyword arguments of the policy: ``net_arch``, ``activation_fn``, ``n_critics``,
-        ``context_encoder_class``, ``context_encoder_kwargs``
+        ``context_encoder_class``, ``context_encoder_kwargs`` (a DoraEncoder's without the four above)
     :param tensorboard_log: folder of TensorBoard logs, or None
     :param verbose: 0 silent, 1 info
     :param seed: seed of torch, numpy and the dataset sampling
@@ -138,14 +157,14 @@ class DORA(OfflineAlgorithm):
         batch_size: int = 256,
         gamma: float = 0.99,
         tau: float = 0.005,
-        cql_weight: float = 5.0,
-        cql_temperature: float = 1.0,
-        cql_n_actions: int = 10,
+        cql_weight: float | None = None,
+        cql_temperature: float | None = None,
+        cql_n_actions: int | None = None,
         target_entropy: str | float = "auto",
         critic_task_mean_noise: float | None = None,
         encoder_max_grad_norm: float | None = None,
         authors_growing_buffer: bool = False,
-        authors_cql_logsumexp: bool = False,
+        authors_cql_logsumexp: bool | None = None,
         observe_task: bool = False,
         learner: str = "cql",
         learner_kwargs: dict[str, Any] | None = None,
@@ -160,6 +179,29 @@ class DORA(OfflineAlgorithm):
         device: th.device | str = "auto",
         _init_setup_model: bool = True,
     ) -> None:
+        # The earlier forms (see the class docstring), translated first: the policy_kwargs that SB3 stores, and
+        # the learner_kwargs, are today's.
+        former = dict(
+            cql_weight=cql_weight,
+            cql_temperature=cql_temperature,
+            cql_n_actions=cql_n_actions,
+            authors_cql_logsumexp=authors_cql_logsumexp,
+        )
+        learner_kwargs = upgrade_learner_arguments(
+            {
+                "learner": learner,
+                "learner_kwargs": learner_kwargs,
+                **{k: v for k, v in former.items() if v is not None},
+            },
+            stacklevel=2,
+        ).get("learner_kwargs")
+        encoder = dict(beta=beta, distortion_alpha=distortion_alpha, ema_lambda=ema_lambda, latent_std=latent_std)
+        defaults = inspect.signature(DORA.__init__).parameters
+        # A value left at its default counts as not given: the encoder's then wins, as it always did.
+        given = {k: v for k, v in encoder.items() if v != defaults[k].default}
+        upgraded = upgrade_encoder_arguments({**given, "policy_kwargs": policy_kwargs}, stacklevel=2)
+        policy_kwargs = upgraded["policy_kwargs"]
+        beta, distortion_alpha, ema_lambda, latent_std = (upgraded.get(k, v) for k, v in encoder.items())
         super().__init__(
             policy,
             env,
@@ -177,7 +219,6 @@ class DORA(OfflineAlgorithm):
             encoder_batch_size=encoder_batch_size,
             encoder_steps=encoder_steps,
             batch_size=batch_size,
-            cql_n_actions=cql_n_actions,
             beta=beta,
             distortion_alpha=distortion_alpha,
             ema_lambda=ema_lambda,
@@ -188,8 +229,6 @@ class DORA(OfflineAlgorithm):
             ent_coef_lr=ent_coef_lr,
             gamma=gamma,
             tau=tau,
-            cql_weight=cql_weight,
-            cql_temperature=cql_temperature,
         )
         self.history_len = int(history_len)
         self.latent_dim = int(latent_dim)
@@ -206,14 +245,10 @@ class DORA(OfflineAlgorithm):
         self.batch_size = int(batch_size)
         self.gamma = gamma
         self.tau = tau
-        self.cql_weight = cql_weight
-        self.cql_temperature = cql_temperature
-        self.cql_n_actions = int(cql_n_actions)
         self.target_entropy = target_entropy
         self.critic_task_mean_noise = critic_task_mean_noise
         self.encoder_max_grad_norm = encoder_max_grad_norm
         self.authors_growing_buffer = bool(authors_growing_buffer)
-        self.authors_cql_logsumexp = bool(authors_cql_logsumexp)
         self.observe_task = bool(observe_task)
         self.learner = learner
         self.learner_kwargs = dict(learner_kwargs or {})
@@ -247,7 +282,8 @@ class DORA(OfflineAlgorithm):
     def set_dataset(self, dataset: str | os.PathLike | MultiTaskDataset) -> None:
         """Attach the offline data (also after :meth:`load`, to train further).
 
-        :param dataset: a collected folder or a :class:`MultiTaskDataset`
+        :param dataset: a collected folder, a family's Minari namespace (``"sb3-dora/cheetah-gravity"``) or a
+            :class:`MultiTaskDataset`
         :raises ValueError: if its spaces differ from the env's or the model's
         """
         if isinstance(dataset, MultiTaskDataset):
@@ -269,7 +305,23 @@ class DORA(OfflineAlgorithm):
         self.dataset = dataset
         self._labels = None
 
+    def _upgrade_saved_arguments(self) -> None:
+        """Translate the attributes of a model saved in an earlier form (:meth:`load` sets them before
+        :meth:`_setup_model`): CQL's hyperparameters as DORA's own attributes move into ``learner_kwargs``, and a
+        DoraEncoder's ``beta``, ``alpha``, ``ema_lambda``, ``latent_std`` in ``context_encoder_kwargs`` become
+        DORA's (there they won over DORA's own, so they do here). Silent: the file is what it is, and the next
+        save writes today's form."""
+        moved = {key: self.__dict__.pop(key) for key in MOVED_LEARNER_ARGUMENTS if key in self.__dict__}
+        if moved:
+            given = {"learner": self.learner, "learner_kwargs": self.learner_kwargs, **moved}
+            self.learner_kwargs = dict(upgrade_learner_arguments(given, warn=False).get("learner_kwargs") or {})
+        upgraded = upgrade_encoder_arguments({"policy_kwargs": self.policy_kwargs}, warn=False)
+        self.policy_kwargs = upgraded.pop("policy_kwargs")
+        for key, value in upgraded.items():  # only the encoder's values: none of DORA's own was passed
+            setattr(self, key, value)
+
     def _setup_model(self) -> None:
+        self._upgrade_saved_arguments()
         self._compiled_critics = None  # compiled again around the new networks
         self._learner = make_learner(self.learner, self.learner_kwargs)
         self.set_random_seed(self.seed)
@@ -277,15 +329,10 @@ class DORA(OfflineAlgorithm):
         policy_kwargs = dict(self.policy_kwargs)
         encoder_class = resolve_encoder_class(policy_kwargs.get("context_encoder_class", DoraEncoder))
         if issubclass(encoder_class, DoraEncoder):
-            # DORA's own hyperparameters reach its encoder unless the user set them there.
+            # DORA's own hyperparameters reach its encoder (context_encoder_kwargs never holds them: __init__ and
+            # _upgrade_saved_arguments moved any there to DORA's).
             encoder_kwargs = dict(policy_kwargs.get("context_encoder_kwargs") or {})
-            for key, value in (
-                ("beta", self.beta),
-                ("alpha", self.distortion_alpha),
-                ("ema_lambda", self.ema_lambda),
-                ("latent_std", self.latent_std),
-            ):
-                encoder_kwargs.setdefault(key, value)
+            encoder_kwargs.update({name: getattr(self, own) for own, name in ENCODER_ARGUMENTS.items()})
             policy_kwargs["context_encoder_kwargs"] = encoder_kwargs
         for key, value in self._learner.policy_kwargs().items():  # EDAC's ensemble size
             if key in policy_kwargs and policy_kwargs[key] != value:
@@ -321,7 +368,61 @@ class DORA(OfflineAlgorithm):
         optimizers = ["actor_optimizer", "critic_optimizer", "ent_coef_optimizer"]
         if self.encoder_optimizer is not None:
             optimizers.insert(0, "encoder_optimizer")
-        return ["policy", *self._learner.saved_modules(), *optimizers], ["log_ent_coef"]
+        return ["policy", *self._learner.modules(), *optimizers], ["log_ent_coef"]
+
+    def __getattr__(self, name: str) -> Any:
+        # Called only when the ordinary lookup fails. The learner's own modules (COMBO's dynamics) read as the
+        # model's attributes of their names: SB3's save and load find them so (as ``dynamics.pth``, the file a
+        # model held when the modules were its attributes), and so does ``model.dynamics``.
+        learner = self.__dict__.get("_learner")
+        if learner is not None and not name.startswith("__"):
+            modules = learner.modules()
+            if name in modules:
+                return modules[name]
+        raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
+
+    # --------------------------------------------------------------------- what a learner uses (LearnerHost)
+
+    def autocast(self) -> AbstractContextManager:
+        """The mixed-precision context of the training's forward passes: bfloat16 matmuls with
+        ``precision="bfloat16"``, else float32 (see ``precision``)."""
+        return self._autocast()
+
+    @property
+    def rng(self) -> np.random.Generator:
+        """The numpy generator of every draw of the training (batches, windows, COMBO's rollouts and fit); a save
+        carries its state."""
+        return self._rng
+
+    @property
+    def resolved_target_entropy(self) -> float:
+        """The target of the automatic entropy coefficient: ``-|A|`` for ``target_entropy="auto"``."""
+        return self._target_entropy
+
+    def critics(self) -> tuple[Any, Any]:
+        """The critic and its target as the offline step calls them: compiled with ``torch_compile`` (once)."""
+        if self._compiled_critics is None:
+            critic, target = self.policy.critic, self.policy.critic_target
+            self._compiled_critics = (
+                (th.compile(critic), th.compile(target)) if self.torch_compile else (critic, target)
+            )
+        return self._compiled_critics
+
+    def critic_context(self, labels: dict[str, th.Tensor], idx: th.Tensor, key: str) -> th.Tensor:
+        """The ``z`` the critics see for the labelled transitions ``idx``: ``labels[key][idx]`` (``key`` ``"z"`` or
+        ``"z_next"``), or with ``critic_task_mean_noise`` their task's mean ``z`` plus Gaussian noise."""
+        if self.critic_task_mean_noise is None:
+            return labels[key][idx]
+        mean = labels["task_mean_z"][labels["task_ids"][idx]]
+        return mean + self.critic_task_mean_noise * th.randn_like(mean)
+
+    def pop_learner_setup_state(self) -> dict[str, Any] | None:
+        """
+        :return: what the checkpoint this model was loaded from carried of the learner's unfinished setup
+            (COMBO's dynamics fit), once: later calls return None
+        """
+        state, self._learner_setup_state = self._learner_setup_state, None
+        return state
 
     # -------------------------------------------------------------------------------------------- learning
 
@@ -487,7 +588,7 @@ class DORA(OfflineAlgorithm):
             self._encoder_state = on_cpu(self.policy.context_encoder.training_state())
         encoder_setup, learner_setup = (
             self.policy.context_encoder.setup_data_progress(),
-            self._learner.setup_state(self),
+            self._learner.setup_state(),
         )
         if encoder_setup is not None:  # saved during the encoder's setup_data (CORRO's CVAE fit)
             self._encoder_setup_state = on_cpu(encoder_setup)
@@ -528,23 +629,8 @@ class DORA(OfflineAlgorithm):
         return labels
 
     def _adam(self, parameters: Iterable[th.Tensor], lr: float) -> th.optim.Adam:
-        """Adam with its fused kernel where the device has one (:func:`~sb3_dora.optim.fused_adam`)."""
+        """Adam with its fused kernel where the device has one (:func:`~sb3_dora.kernels.optim.fused_adam`)."""
         return fused_adam(parameters, self.device, lr=lr)
-
-    def _critics(self) -> tuple[Any, Any]:
-        """The critic and its target as the CQL step calls them: compiled with ``torch_compile`` (once)."""
-        if self._compiled_critics is None:
-            critic, target = self.policy.critic, self.policy.critic_target
-            self._compiled_critics = (
-                (th.compile(critic), th.compile(target)) if self.torch_compile else (critic, target)
-            )
-        return self._compiled_critics
-
-    def _critic_context(self, labels: dict[str, th.Tensor], idx: th.Tensor, key: str) -> th.Tensor:
-        if self.critic_task_mean_noise is None:
-            return labels[key][idx]
-        mean = labels["task_mean_z"][labels["task_ids"][idx]]
-        return mean + self.critic_task_mean_noise * th.randn_like(mean)
 
     def _sample_batch(self, labels: dict[str, th.Tensor], n: int | None = None) -> Batch:
         """``n`` (default ``batch_size``) labelled transitions drawn uniformly from all tasks' data."""
@@ -556,8 +642,8 @@ class DORA(OfflineAlgorithm):
         if self.critic_task_mean_noise is None:  # the critics see the actor's [s, z]: the same tensors
             critic_in, next_critic_in = actor_in, next_actor_in
         else:
-            critic_in = th.cat([obs, self._critic_context(labels, idx, "z")], dim=-1)
-            next_critic_in = th.cat([next_obs, self._critic_context(labels, idx, "z_next")], dim=-1)
+            critic_in = th.cat([obs, self.critic_context(labels, idx, "z")], dim=-1)
+            next_critic_in = th.cat([next_obs, self.critic_context(labels, idx, "z_next")], dim=-1)
         return Batch(
             actor_in=actor_in,
             next_actor_in=next_actor_in,
@@ -600,7 +686,6 @@ _HYPERPARAMETER_RANGES: dict[str, tuple[float, bool, float, bool]] = {
     "encoder_batch_size": (1, True, math.inf, True),
     "encoder_steps": (0, True, math.inf, True),
     "batch_size": (1, True, math.inf, True),
-    "cql_n_actions": (1, True, math.inf, True),
     "beta": (0, True, math.inf, False),
     "distortion_alpha": (0, False, math.inf, False),
     "ema_lambda": (0, False, 1, False),
@@ -611,8 +696,6 @@ _HYPERPARAMETER_RANGES: dict[str, tuple[float, bool, float, bool]] = {
     "ent_coef_lr": (0, False, math.inf, False),
     "gamma": (0, True, 1, False),
     "tau": (0, False, 1, False),
-    "cql_weight": (0, True, math.inf, False),
-    "cql_temperature": (0, False, math.inf, False),
 }
 
 
@@ -631,3 +714,84 @@ def _check_hyperparameters(**values: Any) -> None:
         if not ok:
             bounds = f"{'>=' if closed else '>'} {low:g}" + ("" if high == math.inf else f" and <= {high:g}")
             raise ValueError(f"DORA({name}={value!r}): {name} must be {kind} {bounds}.")
+
+
+#: DORA's arguments that are its encoder's hyperparameters -> the :class:`DoraEncoder` argument each one sets.
+ENCODER_ARGUMENTS: dict[str, str] = {
+    "beta": "beta",
+    "distortion_alpha": "alpha",
+    "ema_lambda": "ema_lambda",
+    "latent_std": "latent_std",
+}
+
+
+def _is_dora_encoder(spec: Any) -> bool:
+    """:return: whether a ``context_encoder_class`` entry (a class, or its name as configs write it) is a
+    :class:`DoraEncoder`; False for one that cannot be resolved here (the policy names the problem later)."""
+    try:
+        return issubclass(resolve_encoder_class(spec), DoraEncoder)
+    except (TypeError, ValueError):
+        return False
+
+
+def upgrade_encoder_arguments(kwargs: Mapping[str, Any], *, warn: bool = True, stacklevel: int = 1) -> dict[str, Any]:
+    """DORA keyword arguments whose ``policy_kwargs.context_encoder_kwargs`` set a DoraEncoder's ``beta``,
+    ``alpha``, ``ema_lambda`` or ``latent_std`` (an earlier form), with those moved to DORA's own ``beta``,
+    ``distortion_alpha``, ``ema_lambda``, ``latent_std``: the one place of the encoder's hyperparameters (see
+    :class:`DORA`). For another encoder class they are that encoder's own, and stay.
+
+    :param kwargs: DORA's keyword arguments, or a part of them (one layer of a config)
+    :param warn: emit a ``DeprecationWarning`` naming what moved
+    :param stacklevel: the warning's, counted from the caller of this function (1: the line that calls it)
+    :return: the arguments (a new dict; ``policy_kwargs`` a new dict too when something moved)
+    :raises ValueError: when ``kwargs`` holds DORA's argument too, with another value
+    """
+    upgraded = dict(kwargs)
+    policy_kwargs = dict(upgraded.get("policy_kwargs") or {})
+    encoder_kwargs = dict(policy_kwargs.get("context_encoder_kwargs") or {})
+    found = [own for own, name in ENCODER_ARGUMENTS.items() if name in encoder_kwargs]
+    if not found or not _is_dora_encoder(policy_kwargs.get("context_encoder_class", DoraEncoder)):
+        return upgraded
+    for own in found:
+        name = ENCODER_ARGUMENTS[own]
+        value = encoder_kwargs.pop(name)
+        if own in upgraded and upgraded[own] != value:
+            raise ValueError(
+                f"DORA got {own}={upgraded[own]!r} and context_encoder_kwargs {name}={value!r}: the encoder's "
+                f"hyperparameters are DORA's own arguments; remove {name} from context_encoder_kwargs."
+            )
+        upgraded[own] = value
+    if encoder_kwargs:
+        policy_kwargs["context_encoder_kwargs"] = encoder_kwargs
+    else:
+        policy_kwargs.pop("context_encoder_kwargs")
+    upgraded["policy_kwargs"] = policy_kwargs
+    if warn:
+        moved = ", ".join(f"{ENCODER_ARGUMENTS[own]} -> {own}={upgraded[own]!r}" for own in found)
+        warnings.warn(
+            f"A DoraEncoder's {', '.join(ENCODER_ARGUMENTS[own] for own in found)} in context_encoder_kwargs is "
+            f"deprecated: the encoder's hyperparameters are DORA's own arguments ({moved}); give them to DORA (in a "
+            "YAML config: beside policy_kwargs, not inside it).",
+            DeprecationWarning,
+            stacklevel=stacklevel + 1,
+        )
+    return upgraded
+
+
+def upgrade_dora_arguments(
+    kwargs: Mapping[str, Any], *, learner: str | None = None, warn: bool = True, stacklevel: int = 1
+) -> dict[str, Any]:
+    """DORA keyword arguments of an earlier form (a config, a run folder's settings), in today's: CQL's
+    hyperparameters moved into ``learner_kwargs`` (:func:`sb3_dora.learners.upgrade_learner_arguments`), a
+    DoraEncoder's out of ``context_encoder_kwargs`` (:func:`upgrade_encoder_arguments`). Today's form comes back
+    unchanged (as a new dict).
+
+    :param kwargs: DORA's keyword arguments, or a part of them (one layer of a config)
+    :param learner: the learner they are for, when ``kwargs`` does not name it (default ``kwargs["learner"]``,
+        else ``cql``)
+    :param warn: emit a ``DeprecationWarning`` naming what moved
+    :param stacklevel: the warning's, counted from the caller of this function (1: the line that calls it)
+    :raises ValueError: for a value given in both forms that differs
+    """
+    upgraded = upgrade_learner_arguments(kwargs, learner=learner, warn=warn, stacklevel=stacklevel + 1)
+    return upgrade_encoder_arguments(upgraded, warn=warn, stacklevel=stacklevel + 1)

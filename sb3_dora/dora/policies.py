@@ -22,10 +22,11 @@ from stable_baselines3.common.utils import is_vectorized_observation
 from torch import nn
 from torch.nn import functional as F
 
-from sb3_dora.amp import autocast_off, compute_dtype
-from sb3_dora.bits import relu_, relu_backward_
+from sb3_dora import kernels
 from sb3_dora.encoders.base import ContextEncoder, resolve_encoder_class
 from sb3_dora.encoders.dora import DoraEncoder
+from sb3_dora.ensemble import EnsembleLinear
+from sb3_dora.kernels.fused_critic import fused_relu_network
 from sb3_dora.offline import check_observations
 
 #: Bounds of the actor's log standard deviation (as SB3's SAC; OfflineRL-Kit's CQL, which the DORA authors ran,
@@ -45,83 +46,13 @@ def _hidden_layers(
     return layers
 
 
-class EnsembleLinear(nn.Module):
-    """``n`` independent linear layers applied as one batched matmul: input ``(n, B, in)``, output ``(n, B, out)``.
-
-    :param n: number of members
-    :param in_features: input size
-    :param out_features: output size
-    """
-
-    def __init__(self, n: int, in_features: int, out_features: int) -> None:
-        super().__init__()
-        self.weight = nn.Parameter(th.empty(n, in_features, out_features))
-        self.bias = nn.Parameter(th.empty(n, 1, out_features))
-        bound = 1.0 / math.sqrt(in_features)  # nn.Linear's default initialisation, per member
-        nn.init.uniform_(self.weight, -bound, bound)
-        nn.init.uniform_(self.bias, -bound, bound)
-
-    def forward(self, x: th.Tensor) -> th.Tensor:
-        return th.baddbmm(self.bias, x, self.weight)
-
-
-class _EnsembleReLUNetwork(th.autograd.Function):
-    """The fused critics' forward and backward passes, layer by layer as autograd would run them on ``baddbmm``
-    and ``relu`` (the same kernels, so the same values bit for bit), with two changes that matter in bfloat16 on a
-    CPU, where the elementwise passes over the ``(n, 7936, 256)`` activations cost as much as the matmuls:
-
-    - ``relu`` runs in place on the matmul's output, on a CPU as an integer clamp (:func:`relu_`);
-    - its backward, ``threshold_backward``, runs in place on the gradient (which this backward made), on a CPU on
-      the integer views of the gradient and the saved output (:func:`relu_backward_`): the same bits, faster.
-
-    Inputs are the network's input ``(n, B, in)`` then each layer's weight ``(n, in, out)`` and bias
-    ``(n, 1, out)``, already in the compute dtype; the gradients go back in that dtype (autocast's casts return
-    them in float32 to the master weights). First-order only: EDAC's second-order penalty uses the plain layers.
-    """
-
-    @staticmethod
-    def forward(ctx: Any, x: th.Tensor, *params: th.Tensor) -> th.Tensor:
-        weights, biases = params[0::2], params[1::2]
-        inputs = [x]
-        for i, (weight, bias) in enumerate(zip(weights, biases, strict=True)):
-            out = th.baddbmm(bias, inputs[-1], weight)
-            if i < len(weights) - 1:
-                inputs.append(relu_(out))
-        ctx.save_for_backward(*inputs, *weights)
-        return out
-
-    @staticmethod
-    def backward(ctx: Any, grad: th.Tensor) -> tuple[th.Tensor | None, ...]:
-        if th.is_grad_enabled():  # create_graph=True: these kernels are not differentiable again
-            raise RuntimeError(
-                "EnsembleCritic's fused pass gives first-order gradients only; for a gradient of its gradient "
-                "call the plain layers, critic.net(x.expand(n_critics, -1, -1)), as EDAC's penalty does."
-            )
-        saved = ctx.saved_tensors
-        n_layers = len(saved) // 2
-        inputs, weights = saved[:n_layers], saved[n_layers:]
-        needs = ctx.needs_input_grad
-        grads: list[th.Tensor | None] = [None] * (1 + 2 * n_layers)
-        for i in reversed(range(n_layers)):
-            if i < n_layers - 1:  # through the relu that made the next layer's input
-                grad = relu_backward_(grad, inputs[i + 1])  # grad: this backward's own
-            if needs[1 + 2 * i]:
-                grads[1 + 2 * i] = th.bmm(inputs[i].transpose(1, 2), grad)
-            if needs[2 + 2 * i]:
-                grads[2 + 2 * i] = grad.sum(1, keepdim=True)
-            if i > 0 or needs[0]:
-                grad = th.bmm(grad, weights[i].transpose(1, 2))
-        grads[0] = grad if needs[0] else None
-        return tuple(grads)
-
-
 class EnsembleCritic(nn.Module):
     """Twin (or more) Q-networks fused into one batched network, so both critics cost one matmul per layer.
 
-    With ReLU activations, the forward and backward passes run as one autograd function
-    (:class:`_EnsembleReLUNetwork`) that gives the same values as the layers of :attr:`net`, with faster
-    elementwise passes in bfloat16 on CPUs (benchmarks/RESULTS.md); ``net`` itself stays the network's definition
-    (and its state dict's), and EDAC's second-order penalty calls it directly.
+    With ReLU activations, the forward and backward passes run as one autograd function that gives the same values
+    as the layers of :attr:`net` (:func:`~sb3_dora.kernels.fused_critic.fused_relu_network`, a CPU speed-up:
+    ``SB3_DORA_KERNELS_OFF=fused_critic`` turns it off); ``net`` itself stays the network's definition (and its
+    state dict's), and EDAC's second-order penalty calls it directly.
 
     :param in_dim: size of ``[s, z, a]``
     :param net_arch: hidden layer sizes
@@ -139,16 +70,10 @@ class EnsembleCritic(nn.Module):
     def forward(self, x: th.Tensor) -> th.Tensor:
         """:param x: ``[s, z, a]`` of shape ``(B, in_dim)``. :return: Q-values of shape ``(n_critics, B)``."""
         x = x.unsqueeze(0).expand(self.n_critics, -1, -1)
-        if not self.fused_relu:
-            q = self.net(x)
+        if self.fused_relu and kernels.enabled("fused_critic"):
+            q = fused_relu_network(x, [layer for layer in self.net if isinstance(layer, EnsembleLinear)])
         else:
-            dtype = compute_dtype(x)
-            params = [
-                p.to(dtype) for layer in self.net if isinstance(layer, EnsembleLinear) for p in layer.parameters()
-            ]
-            # cast above, as autocast casts a baddbmm's arguments
-            with autocast_off(x.device.type):
-                q = _EnsembleReLUNetwork.apply(x.to(dtype), *params)
+            q = self.net(x)
         # float32 out whatever the precision of the matmuls (autocast): the losses are computed in float32
         return q.squeeze(-1).float()
 

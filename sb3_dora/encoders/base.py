@@ -75,8 +75,10 @@ class ContextEncoder(nn.Module, ABC):
         """
 
     def setup_data_progress(self) -> dict[str, Any] | None:
-        """:return: while :meth:`setup_data` calls its ``after_step``, what lets it go on from there (a picklable
-        mapping); otherwise None (default: always)."""
+        """
+        :return: while :meth:`setup_data` calls its ``after_step``, what lets it go on from there (a picklable mapping);
+            otherwise None (default: always).
+        """
         return None
 
     def training_state(self) -> dict[str, Any]:
@@ -217,8 +219,8 @@ def resolve_encoder_class(spec: str | type[ContextEncoder]) -> type[ContextEncod
     if isinstance(spec, str):
         import os
 
-        import sb3_dora.encoders  # noqa: F401  (this package's encoders are defined)
-
+        # The package's own encoders are registered: importing this module ran sb3_dora/__init__, which imports
+        # sb3_dora.encoders.
         found = _named(spec)
         if not found:  # a job's process: the encoders its command line named
             for given in filter(None, os.environ.get(ENCODERS_VARIABLE, "").split(",")):

@@ -38,7 +38,7 @@ from torch import nn
 
 from sb3_dora.encoders.base import ContextEncoder, masked_mean, window_transitions
 from sb3_dora.encoders.focal import transition_mlp
-from sb3_dora.optim import fused_adam
+from sb3_dora.kernels.optim import fused_adam
 
 if TYPE_CHECKING:
     from sb3_dora.data.dataset import MultiTaskDataset
@@ -232,8 +232,10 @@ class CorroEncoder(ContextEncoder):
         self.cvae.requires_grad_(False)
 
     def setup_data_progress(self) -> dict[str, Any] | None:
-        """:return: while :meth:`setup_data` calls its ``after_step``: the CVAE's weights and optimizer state, the
-        epoch, the batches done in it, the random state that draws its order again and its loss sum so far"""
+        """
+        :return: while :meth:`setup_data` calls its ``after_step``: the CVAE's weights and optimizer state, the epoch,
+            the batches done in it, the random state that draws its order again and its loss sum so far
+        """
         if self._progress is None:
             return None
         return {

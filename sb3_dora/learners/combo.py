@@ -14,11 +14,14 @@ model-generated transitions, with OfflineRL-Kit's defaults (``offlinerlkit/polic
 - Each step's batch is ``real_ratio`` real transitions and the rest from the model buffer. The critics'
   loss: the Bellman error on the mixed batch (deterministic backup, as the CQL learner) plus ``cql_weight`` times
   the CQL(H) soft maximum over sampled actions at the mixed batch's states ("rho_s = mix") minus the mean Q of
-  the real transitions. The actor is SAC's on the mixed batch.
+  the real transitions (the same four hyperparameters as the CQL learner's, ``cql_weight``, ``cql_temperature``,
+  ``cql_n_actions``, ``authors_cql_logsumexp``, with its defaults). The actor is SAC's on the mixed batch.
+- The learner owns its dynamics ensemble (:meth:`COMBO.modules`): the host saves and loads it with its networks
+  (as ``dynamics.pth`` in the zip) and shows it as ``model.dynamics``.
 
 Where it differs from the reference: the dynamics take ``z`` (above); the soft maximum covers all
 ``3 * cql_n_actions`` sampled actions (the reference's, as the CQL learner's, covers 3 values:
-``DORA(authors_cql_logsumexp=True)``); the model buffer is not part of a checkpoint (hundreds of MB at the
+``authors_cql_logsumexp=True``); the model buffer is not part of a checkpoint (hundreds of MB at the
 reference's sizes): a resumed training refills it with a rollout at its first step, so COMBO's resume is exact
 up to those rollouts, not bit for bit.
 """
@@ -26,19 +29,24 @@ up to those rollouts, not bit for bit.
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from typing import TYPE_CHECKING, Any, ClassVar
+from typing import Any, ClassVar
 
 import numpy as np
 import torch as th
+from torch import nn
 
-from sb3_dora.learners.base import Batch, OfflineLearner, actor_and_entropy_step, critic_step
-from sb3_dora.learners.cql import data_and_sampled_q, deterministic_target, sampled_actions, soft_maximum
+from sb3_dora.learners.base import Batch, LearnerHost, OfflineLearner, actor_and_entropy_step, critic_step
+from sb3_dora.learners.cql import (
+    CQL_DEFAULTS,
+    check_cql_arguments,
+    data_and_sampled_q,
+    deterministic_target,
+    sampled_actions,
+    soft_maximum,
+)
 from sb3_dora.learners.dynamics import GaussianEnsemble
 from sb3_dora.learners.termination import termination_fn
 from sb3_dora.offline import upload
-
-if TYPE_CHECKING:
-    from sb3_dora.dora.dora import DORA
 
 
 class COMBO(OfflineLearner):
@@ -58,6 +66,10 @@ class COMBO(OfflineLearner):
     :param dynamics_batch_size: transitions per dynamics step (256)
     :param dynamics_max_epochs: an upper bound of the dynamics' epochs (None: until early stopping, as the
         reference)
+    :param cql_weight: weight of the conservative term (the CQL learner's default, 5.0)
+    :param cql_temperature: temperature of its soft maximum (1.0)
+    :param cql_n_actions: actions sampled per state and per kind (random, pi(s), pi(s')) (10)
+    :param authors_cql_logsumexp: the authors' soft maximum (:class:`~sb3_dora.learners.CQL`'s), off by default
     """
 
     name: ClassVar[str] = "combo"
@@ -76,6 +88,10 @@ class COMBO(OfflineLearner):
         dynamics_lr: float = 1e-3,
         dynamics_batch_size: int = 256,
         dynamics_max_epochs: int | None = None,
+        cql_weight: float = CQL_DEFAULTS["cql_weight"],
+        cql_temperature: float = CQL_DEFAULTS["cql_temperature"],
+        cql_n_actions: int = CQL_DEFAULTS["cql_n_actions"],
+        authors_cql_logsumexp: bool = CQL_DEFAULTS["authors_cql_logsumexp"],
     ) -> None:
         if not 0.0 < real_ratio <= 1.0:
             raise ValueError(f"real_ratio must be in (0, 1], got {real_ratio}.")
@@ -97,55 +113,64 @@ class COMBO(OfflineLearner):
         self.dynamics_lr = float(dynamics_lr)
         self.dynamics_batch_size = int(dynamics_batch_size)
         self.dynamics_max_epochs = dynamics_max_epochs
+        self.cql_weight, self.cql_temperature, self.cql_n_actions, self.authors_cql_logsumexp = check_cql_arguments(
+            cql_weight, cql_temperature, cql_n_actions, authors_cql_logsumexp
+        )
+        self.dynamics: GaussianEnsemble | None = None  # built by init_networks, for the host's networks' sizes
         self._buffer: dict[str, th.Tensor] | None = None
         self._buffer_size = self._buffer_next = 0
         self._labels: dict[str, th.Tensor] | None = None
 
     # ----------------------------------------------------------------------------------------- dynamics
 
-    def saved_modules(self) -> list[str]:
-        return ["dynamics"]
+    def modules(self) -> dict[str, nn.Module]:
+        return {} if self.dynamics is None else {"dynamics": self.dynamics}
 
-    def init_networks(self, model: DORA) -> None:
-        obs_dim, act_dim = model.policy.obs_dim, model.policy.act_dim
-        model.dynamics = GaussianEnsemble(
-            obs_dim + model.latent_dim + act_dim,
+    def init_networks(self, host: LearnerHost) -> None:
+        obs_dim, act_dim = host.policy.obs_dim, host.policy.act_dim
+        self.dynamics = GaussianEnsemble(
+            obs_dim + host.latent_dim + act_dim,
             obs_dim + 1,
             self.n_members,
             self.n_elites,
             self.dynamics_hidden,
             self.dynamics_weight_decays,
-        ).to(model.device)
+        ).to(host.device)
+
+    def _built(self) -> GaussianEnsemble:
+        if self.dynamics is None:
+            raise RuntimeError("COMBO's dynamics are built by init_networks(host), which its host calls first.")
+        return self.dynamics
 
     def setup(
-        self, model: DORA, labels: dict[str, th.Tensor], *, after_step: Callable[[str], None] | None = None
+        self, host: LearnerHost, labels: dict[str, th.Tensor], *, after_step: Callable[[str], None] | None = None
     ) -> bool:
-        dynamics: GaussianEnsemble = model.dynamics
-        self._termination = termination_fn(model.dataset.env_id)
+        dynamics = self._built()
+        self._termination = termination_fn(host.dataset.env_id)
         self._labels = labels  # the rollouts' start states
         if bool(dynamics.trained):
             return False
-        resume, model._learner_setup_state = model._learner_setup_state, None  # a checkpoint's fit, if any
+        resume = host.pop_learner_setup_state()  # a checkpoint's fit, if any
         obs = labels["observations"].float()
         inputs = th.cat([obs, labels["z"], labels["actions"]], dim=-1)
         targets = th.cat([labels["next_observations"].float() - obs, labels["rewards"].float()[:, None]], dim=-1)
         result = dynamics.fit(
             inputs,
             targets,
-            model._rng,
+            host.rng,
             batch_size=self.dynamics_batch_size,
             lr=self.dynamics_lr,
             max_epochs=self.dynamics_max_epochs,
-            autocast=model._autocast,
+            autocast=host.autocast,
             resume=resume,
             after_step=after_step,
         )
-        model.logger.record("dynamics/epochs", result["epochs"])
-        model.logger.record("dynamics/holdout_mse", result["holdout_mse"])
+        host.logger.record("dynamics/epochs", result["epochs"])
+        host.logger.record("dynamics/holdout_mse", result["holdout_mse"])
         return True
 
-    def setup_state(self, model: DORA) -> dict[str, Any] | None:
-        return model.dynamics.fit_progress()
+    def setup_state(self) -> dict[str, Any] | None:
+        return None if self.dynamics is None else self.dynamics.fit_progress()
 
     # ----------------------------------------------------------------------------------------- rollouts
 
@@ -164,18 +189,19 @@ class COMBO(OfflineLearner):
         self._buffer_size = min(self._buffer_size + n, capacity)
 
     @th.no_grad()
-    def rollout(self, model: DORA, labels: dict[str, th.Tensor]) -> int:
+    def rollout(self, host: LearnerHost, labels: dict[str, th.Tensor]) -> int:
         """One round of model rollouts of the current policy from real states, z held at the start's.
 
         :return: the transitions added
         """
-        idx = upload(model._rng.integers(len(model.dataset), size=self.rollout_batch_size), model.device)
+        dynamics = self._built()
+        idx = upload(host.rng.integers(len(host.dataset), size=self.rollout_batch_size), host.device)
         obs, z = labels["observations"][idx].float(), labels["z"][idx]
-        critic_z = model._critic_context(labels, idx, "z")
+        critic_z = host.critic_context(labels, idx, "z")
         added = 0
         for _ in range(self.rollout_length):
-            actions = model.policy.actor.sample(th.cat([obs, z], dim=-1))[0]
-            delta = model.dynamics.sample(th.cat([obs, z, actions], dim=-1))
+            actions = host.policy.actor.sample(th.cat([obs, z], dim=-1))[0]
+            delta = dynamics.sample(th.cat([obs, z, actions], dim=-1))
             next_obs, rewards = obs + delta[:, :-1], delta[:, -1]
             terminated = self._termination(next_obs)
             rows = dict(observations=obs, z=z, critic_z=critic_z, actions=actions, rewards=rewards)
@@ -187,8 +213,8 @@ class COMBO(OfflineLearner):
             obs, z, critic_z = next_obs[alive], z[alive], critic_z[alive]
         return added
 
-    def _model_batch(self, model: DORA, n: int) -> Batch:
-        idx = upload(model._rng.integers(self._buffer_size, size=n), model.device)
+    def _model_batch(self, host: LearnerHost, n: int) -> Batch:
+        idx = upload(host.rng.integers(self._buffer_size, size=n), host.device)
         rows = {key: value[idx] for key, value in self._buffer.items()}
         return Batch(
             actor_in=th.cat([rows["observations"], rows["z"]], dim=-1),
@@ -202,28 +228,30 @@ class COMBO(OfflineLearner):
 
     # ------------------------------------------------------------------------------------------- update
 
-    def update(self, model: DORA, batch: Batch) -> dict[str, th.Tensor]:
+    def update(self, host: LearnerHost, batch: Batch) -> dict[str, th.Tensor]:
         """One COMBO step: ``batch`` holds real transitions, of which ``real_ratio * batch_size`` are kept and
         the rest of the batch comes from the model buffer."""
-        n_act = model.cql_n_actions
-        critic, critic_target = model._critics()
-        if self._buffer is None or model.num_timesteps % self.rollout_freq == 0:
-            self.rollout(model, self._labels)
+        n_act = self.cql_n_actions
+        critic, critic_target = host.critics()
+        if self._buffer is None or host.num_timesteps % self.rollout_freq == 0:
+            self.rollout(host, self._labels)
         n_real = max(1, round(self.real_ratio * len(batch)))
         real = Batch(**{name: getattr(batch, name)[:n_real] for name in Batch.__dataclass_fields__})
-        mixed = Batch.concat(real, self._model_batch(model, len(batch) - n_real)) if n_real < len(batch) else real
-        logs = actor_and_entropy_step(model, mixed, critic)
+        mixed = Batch.concat(real, self._model_batch(host, len(batch) - n_real)) if n_real < len(batch) else real
+        logs = actor_and_entropy_step(host, mixed, critic)
 
-        sampled, sampled_log_density, next_actions = sampled_actions(model, mixed, n_act)
-        target_q = deterministic_target(model, critic_target, mixed, next_actions)  # on the mixed batch, as CQL's
-        q_all = data_and_sampled_q(model, critic, mixed, sampled)
+        sampled, sampled_log_density, next_actions = sampled_actions(host, mixed, n_act)
+        target_q = deterministic_target(host, critic_target, mixed, next_actions)  # on the mixed batch, as CQL's
+        q_all = data_and_sampled_q(host, critic, mixed, sampled)
         q_data = q_all[:, 0]
         td_loss = (q_data - target_q).square().mean(dim=-1).sum()
         # Conservative term: soft maximum at the mixed states, minus Q of the real transitions only.
-        soft_max = soft_maximum(model, q_all[:, 1:], sampled_log_density, n_act)
+        soft_max = soft_maximum(
+            q_all[:, 1:], sampled_log_density, n_act, self.cql_temperature, self.authors_cql_logsumexp
+        )
         penalty = soft_max.mean(dim=-1) - q_data[:, :n_real].mean(dim=-1)
-        critic_loss = td_loss + model.cql_weight * penalty.sum()
-        critic_step(model, critic_loss)
+        critic_loss = td_loss + self.cql_weight * penalty.sum()
+        critic_step(host, critic_loss)
 
         return {
             "actor_loss": logs["actor_loss"],

@@ -20,7 +20,7 @@ Three things the reference does not do, none of which changes a value beyond rou
 - The per-layer L2 term is Adam's ``weight_decay`` (:meth:`GaussianEnsemble.optimizer`), not a term of the
   loss: the reference's ``w / 2 * ||W||^2`` has the gradient ``w * W``, which is what Adam's (not AdamW's) weight
   decay adds to the gradient, here inside the fused kernel. The term's twenty autograd operations a step (and
-  their backward) were about a tenth of a training step (``benchmarks/dynamics_fit.py``, ``benchmarks/RESULTS.md``).
+  their backward) were about a tenth of a training step (``benchmarks/dynamics_fit.py``; ``docs/performance.md``).
 """
 
 from __future__ import annotations
@@ -35,9 +35,9 @@ import torch as th
 from torch import nn
 from torch.nn import functional as F
 
-from sb3_dora.amp import autocast_off
-from sb3_dora.dora.policies import EnsembleLinear
-from sb3_dora.optim import fused_adam
+from sb3_dora.ensemble import EnsembleLinear
+from sb3_dora.kernels.amp import autocast_off
+from sb3_dora.kernels.optim import fused_adam
 
 
 class GaussianEnsemble(nn.Module):
@@ -257,10 +257,11 @@ class GaussianEnsemble(nn.Module):
         return {"epochs": float(epoch), "holdout_mse": float(errors[self.elites].mean())}
 
     def fit_progress(self) -> dict[str, Any] | None:
-        """:return: while :meth:`fit` calls its ``after_step``, where the fit stands (its ``resume``: the random
-        states that draw its split, bootstraps and the current epoch's order again, the epoch, the batches done
-        in it, the early stopping's counters, each member's best weights and the optimizer's state); otherwise
-        None"""
+        """
+        :return: while :meth:`fit` calls its ``after_step``, where the fit stands (its ``resume``: the random states
+            that draw its split, bootstraps and the current epoch's order again, the epoch, the batches done in it, the
+            early stopping's counters, each member's best weights and the optimizer's state); otherwise None
+        """
         if self._progress is None:
             return None
         return {**self._progress, "optimizer": self._progress["optimizer"].state_dict()}

@@ -18,15 +18,12 @@ runs the ensemble twice on the same input).
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any, ClassVar
+from typing import Any, ClassVar
 
 import torch as th
 from torch import nn
 
-from sb3_dora.learners.base import Batch, OfflineLearner, actor_and_entropy_step, critic_step
-
-if TYPE_CHECKING:
-    from sb3_dora.dora.dora import DORA
+from sb3_dora.learners.base import Batch, LearnerHost, OfflineLearner, actor_and_entropy_step, critic_step
 
 
 def diversity_penalty(critic_net: nn.Module, critic_in: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
@@ -82,37 +79,37 @@ class EDAC(OfflineLearner):
     def policy_kwargs(self) -> dict[str, Any]:
         return {"n_critics": self.n_critics}
 
-    def init_networks(self, model: DORA) -> None:
-        layers = [m for m in model.policy.critic.net if hasattr(m, "weight")]
+    def init_networks(self, host: LearnerHost) -> None:
+        layers = [m for m in host.policy.critic.net if hasattr(m, "weight")]
         with th.no_grad():
             for layer in layers[:-1]:
                 layer.bias.fill_(0.1)
             layers[-1].weight.uniform_(-3e-3, 3e-3)
             layers[-1].bias.uniform_(-3e-3, 3e-3)
-        model.policy.critic_target.load_state_dict(model.policy.critic.state_dict())
+        host.policy.critic_target.load_state_dict(host.policy.critic.state_dict())
 
-    def _ent_coef(self, model: DORA) -> th.Tensor:
-        ent_coef = model.log_ent_coef.detach().exp()
+    def _ent_coef(self, host: LearnerHost) -> th.Tensor:
+        ent_coef = host.log_ent_coef.detach().exp()
         return ent_coef if self.max_ent_coef is None else ent_coef.clamp(max=self.max_ent_coef)
 
-    def update(self, model: DORA, batch: Batch) -> dict[str, th.Tensor]:
-        policy = model.policy
-        critic, critic_target = model._critics()
-        logs = actor_and_entropy_step(model, batch, critic, max_ent_coef=self.max_ent_coef)
+    def update(self, host: LearnerHost, batch: Batch) -> dict[str, th.Tensor]:
+        policy = host.policy
+        critic, critic_target = host.critics()
+        logs = actor_and_entropy_step(host, batch, critic, max_ent_coef=self.max_ent_coef)
 
-        with th.no_grad(), model._autocast():
+        with th.no_grad(), host.autocast():
             # y = r + gamma (1 - d) (min_k Q'_k(s', z', a') - alpha log pi(a'|s', z')), alpha as just updated.
             next_actions, next_log_prob = policy.actor.sample(batch.next_actor_in)
             next_q = critic_target(th.cat([batch.next_critic_in, next_actions], dim=-1)).min(dim=0).values
             if not self.deterministic_backup:
-                next_q = next_q - self._ent_coef(model) * next_log_prob
-            target_q = batch.rewards + model.gamma * batch.not_done * next_q
+                next_q = next_q - self._ent_coef(host) * next_log_prob
+            target_q = batch.rewards + host.gamma * batch.not_done * next_q
 
-        with model._autocast():
+        with host.autocast():
             diversity, q_data = diversity_penalty(policy.critic.net, batch.critic_in, batch.actions)
         td_loss = (q_data - target_q).square().mean(dim=-1).sum()
         critic_loss = td_loss + self.eta * diversity
-        critic_step(model, critic_loss)
+        critic_step(host, critic_loss)
 
         return {
             "actor_loss": logs["actor_loss"],

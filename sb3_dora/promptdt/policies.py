@@ -4,8 +4,8 @@ The model (mxu34/prompt-dt's ``PromptDecisionTransformer``, built from ``torch.n
 is three tokens, return-to-go, state and action, each a linear embedding plus a learned timestep embedding; the
 prompt's steps are tokens of the same layout with embeddings of their own, prepended to the sequence; a causal
 pre-norm transformer (GPT-2's layout: 3 layers, 1 head, width 128, inner 512, ReLU, dropout 0.1; on a CPU in
-training the dropouts are :mod:`~sb3_dora.promptdt.dropout`'s, 0.100006, and the layers
-:class:`~sb3_dora.promptdt.layers.CpuTransformerEncoderLayer`'s) reads them, and the
+training the dropouts are :mod:`~sb3_dora.kernels.dropout`'s, 0.100006, and the layers
+:class:`~sb3_dora.kernels.transformer.CpuTransformerEncoderLayer`'s) reads them, and the
 action of step t is predicted (tanh) from the output at step t's state token.
 
 ``predict`` follows sb3-contrib RecurrentPPO's contract: ``state`` holds each episode's last steps (states,
@@ -28,9 +28,9 @@ from stable_baselines3.common.preprocessing import get_action_dim
 from stable_baselines3.common.utils import is_vectorized_observation
 from torch import nn
 
+from sb3_dora.kernels.dropout import CpuDropout
+from sb3_dora.kernels.transformer import CpuTransformerEncoderLayer
 from sb3_dora.offline import check_observations
-from sb3_dora.promptdt.dropout import CpuDropout
-from sb3_dora.promptdt.layers import CpuTransformerEncoderLayer
 
 #: ``state`` of :meth:`PromptDTPolicy.predict`: (states ``(n, L, obs)``, actions ``(n, L, |A|)``, returns-to-go
 #: ``(n, L)``, timesteps ``(n, L)``, steps held ``(n,)``), ``L = max(context_len, prompt_len + 1)``.

@@ -21,10 +21,10 @@ episode's earlier steps in front instead of padding (online, the context is alwa
 since SB3's ``predict`` receives no reward, the
 return-to-go falls by a reward model's estimate ``r(s, a, s')``, trained on the same data alongside the
 transformer (MSE, Adam 1e-3), instead of the env's reward. On a CPU in training, every dropout (embeddings,
-attention weights, layers) draws its mask with :mod:`sb3_dora.promptdt.dropout` (a drop probability of
+attention weights, layers) draws its mask with :mod:`sb3_dora.kernels.dropout` (a drop probability of
 ``round(0.1 * 2**15) / 2**15`` = 0.100006, from a quarter of the random draws, NumPy's generator seeded by
 torch's) and applies it as an integer pass; the layers' training pass is
-:class:`~sb3_dora.promptdt.layers.CpuTransformerEncoderLayer`'s (the same function, fewer passes over memory).
+:class:`~sb3_dora.kernels.transformer.CpuTransformerEncoderLayer`'s (the same function, fewer passes over memory).
 """
 
 from __future__ import annotations
@@ -42,8 +42,8 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback
 import nonstationary_envs
 from sb3_dora.checkpoint import CHECKPOINT_EVERY_MINUTES, CHECKPOINT_EVERY_STEPS
 from sb3_dora.data.dataset import MultiTaskDataset
+from sb3_dora.kernels.optim import fused_adam
 from sb3_dora.offline import OfflineAlgorithm, check_precision, upload
-from sb3_dora.optim import fused_adam
 from sb3_dora.promptdt.policies import PromptDTPolicy, PromptDTState, Steps
 
 SelfPromptDT = TypeVar("SelfPromptDT", bound="PromptDT")

@@ -110,8 +110,10 @@ def task_set(env_id: str, split: str) -> tuple[Task, ...]:
 
 
 def parameter_name(env_id: str) -> str:
-    """:return: the name of the parameter a family scales (``"gravity"``, ``"dof_damping"``, ``"body_mass:torso"``,
-    ``"actuator_gear:reversed_below_1"``)."""
+    """
+    :return: the name of the parameter a family scales (``"gravity"``, ``"dof_damping"``, ``"body_mass:torso"``,
+        ``"actuator_gear:reversed_below_1"``).
+    """
     family = FAMILIES[_family_id(env_id)]
     kwargs = family["parameter_kwargs"]
     if "body" in kwargs:

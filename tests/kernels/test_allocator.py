@@ -12,7 +12,7 @@ import sys
 
 import pytest
 
-from sb3_dora.allocator import OPT_OUT, glibc_mallopt, user_allocator_settings
+from sb3_dora.kernels.allocator import OPT_OUT, glibc_mallopt, user_allocator_settings
 
 needs_glibc = pytest.mark.skipif(glibc_mallopt() is None, reason="mallopt's thresholds are glibc's")
 
@@ -24,7 +24,7 @@ needs_glibc = pytest.mark.skipif(glibc_mallopt() is None, reason="mallopt's thre
 CHILD = """
 import json, resource, sys
 import torch
-from sb3_dora.allocator import retain_freed_memory
+from sb3_dora.kernels.allocator import retain_freed_memory
 applied = retain_freed_memory() if sys.argv[1] == "call" else None
 faults = []
 for _ in range(8):

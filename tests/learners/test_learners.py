@@ -2,19 +2,34 @@
 
 from __future__ import annotations
 
+import ast
 import copy
+import json
 import math
+import warnings
+import zipfile
 from functools import partial
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
 import torch as th
 from conftest import TINY_DORA
 
+import sb3_dora
 from sb3_dora import DORA
 from sb3_dora.dora.policies import EnsembleCritic
-from sb3_dora.learners import CQL, Batch, make_learner
+from sb3_dora.learners import (
+    CQL,
+    Batch,
+    LearnerActor,
+    LearnerHost,
+    LearnerPolicy,
+    inherited_learner_kwargs,
+    make_learner,
+    upgrade_learner_arguments,
+)
 from sb3_dora.learners.base import polyak_update
 from sb3_dora.learners.cql import cql_penalty, sampled_actions
 from sb3_dora.learners.dynamics import GaussianEnsemble
@@ -52,24 +67,16 @@ def test_edac_identical_critics_have_the_largest_penalty() -> None:
     assert float(penalty.detach()) == pytest.approx(4.0, rel=1e-6)
 
 
-class _Model:
-    """What :func:`cql_penalty` reads of DORA."""
-
-    def __init__(self, temperature: float = 1.0, authors: bool = False) -> None:
-        self.cql_temperature = temperature
-        self.authors_cql_logsumexp = authors
-
-
 def test_cql_penalty_by_hand() -> None:
     # One critic, one state, one action per kind (random, pi(s), pi(s')), Q(s, a_data) = 1.
     # (Q - log density): 2 - log 0.5, 0 + 1, 1 - 0, so logsumexp = log(2 e^2 + e + e) and the penalty is that - 1.
     q_all = th.tensor([[[1.0], [2.0], [0.0], [1.0]]])  # (critics, 1 + 3n, B)
     log_density = th.tensor([[math.log(0.5)], [-1.0], [0.0]])
-    penalty, q_data = cql_penalty(_Model(), q_all, log_density, n_act=1)
+    penalty, q_data = cql_penalty(q_all, log_density, n_act=1)
     assert float(penalty[0]) == pytest.approx(math.log(2 * math.e**2 + 2 * math.e) - 1, rel=1e-6)
     assert q_data.tolist() == [[1.0]]
     # Temperature T: T * logsumexp(x / T) - Q_data, x as above.
-    penalty, _ = cql_penalty(_Model(temperature=2.0), q_all, log_density, n_act=1)
+    penalty, _ = cql_penalty(q_all, log_density, n_act=1, temperature=2.0)
     expected = 2 * math.log(math.exp((2 - math.log(0.5)) / 2) + 2 * math.exp(0.5)) - 1
     assert float(penalty[0]) == pytest.approx(expected, rel=1e-6)
 
@@ -78,10 +85,10 @@ def test_cql_penalty_over_all_actions_and_the_authors_variant() -> None:
     # n = 2 per kind, log densities 0: random (0, 1), pi(s) (1, 0), pi(s') (0, 0), Q(s, a_data) = 0.
     q_all = th.tensor([[0.0, 0.0, 1.0, 1.0, 0.0, 0.0, 0.0]]).unsqueeze(-1)
     zeros = th.zeros(6, 1)
-    ours, _ = cql_penalty(_Model(), q_all, zeros, n_act=2)
+    ours, _ = cql_penalty(q_all, zeros, n_act=2)
     assert float(ours[0]) == pytest.approx(math.log(4 + 2 * math.e), rel=1e-6)  # over all 6 actions
     # The authors': over the 3 kinds for each sample index (log(1 + e + 1) for both), then the mean.
-    authors, _ = cql_penalty(_Model(authors=True), q_all, zeros, n_act=2)
+    authors, _ = cql_penalty(q_all, zeros, n_act=2, authors_logsumexp=True)
     assert float(authors[0]) == pytest.approx(math.log(2 + math.e), rel=1e-6)
 
 
@@ -196,8 +203,12 @@ def test_bad_learners_and_their_kwargs_are_named(random_collected: Path) -> None
         DORA(dataset=random_collected, learner="iql")
     with pytest.raises(ValueError, match=r"unknown learner_kwargs \['etta'\]: it takes n_critics, eta"):
         DORA(dataset=random_collected, learner="edac", learner_kwargs={"etta": 1})
-    with pytest.raises(ValueError, match=r"'cql' got unknown learner_kwargs \['eta'\].*DORA's own cql_\* arguments"):
+    with pytest.raises(ValueError, match=r"'cql' got unknown learner_kwargs \['eta'\]: it takes cql_weight, cql_tem"):
         make_learner("cql", {"eta": 1.0})
+    with pytest.raises(ValueError, match=r"learner_kwargs cql_n_actions=0: cql_n_actions must be an integer >= 1"):
+        make_learner("combo", {"cql_n_actions": 0})
+    with pytest.raises(ValueError, match=r"learner_kwargs cql_temperature=0.0: cql_temperature must be a number > 0"):
+        make_learner("cql", {"cql_temperature": 0.0})
     with pytest.raises(ValueError, match="at least 2 critics"):
         make_learner("edac", {"n_critics": 1})
     with pytest.raises(ValueError, match=r"policy_kwargs n_critics=2 contradicts learner 'edac'"):
@@ -427,3 +438,260 @@ def test_the_learners_train_in_bfloat16_and_save_float32(
     loaded = DORA.load(tmp_path / "m.zip")
     assert {p.dtype for p in loaded.policy.parameters()} == {th.float32}
     assert np.isfinite(loaded.predict(np.zeros(9, dtype=np.float32))[0]).all()
+
+
+# ------------------------------------------------------------------------------- standing alone: LearnerHost
+
+
+def _module_file(name: str) -> Path | None:
+    path = Path(sb3_dora.__file__).parent.parent.joinpath(*name.split("."))
+    for candidate in (path.with_suffix(".py"), path / "__init__.py"):
+        if candidate.is_file():
+            return candidate
+    return None
+
+
+def _package_imports(path: Path, module: str) -> set[str]:
+    """The sb3_dora modules that one file imports, anywhere in it (TYPE_CHECKING blocks and functions too)."""
+    package = module if path.name == "__init__.py" else module.rpartition(".")[0]
+    found = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            found |= {alias.name for alias in node.names}
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:  # relative: from the package, up level - 1
+                parts = package.split(".")[: len(package.split(".")) - node.level + 1]
+                base = ".".join([*parts, *([node.module] if node.module else [])])
+            for alias in node.names:  # `from sb3_dora import kernels` imports the module sb3_dora.kernels
+                found.add(f"{base}.{alias.name}" if _module_file(f"{base}.{alias.name}") else base)
+    # Importing a.b.c runs the __init__ of a.b first (but the root's: importing any module of it runs that).
+    return {
+        ".".join(name.split(".")[:i])
+        for name in found
+        if name.split(".")[0] == "sb3_dora"
+        for i in range(1 if name == "sb3_dora" else 2, name.count(".") + 2)
+    }
+
+
+def test_no_learner_module_imports_the_algorithm_that_hosts_it() -> None:
+    # The import graph from every module of sb3_dora.learners, followed through the package's modules it reaches:
+    # neither sb3_dora.dora (which imports the learners) nor the package's root (which imports DORA) is in it.
+    learners = Path(sb3_dora.__file__).parent / "learners"
+    todo = [f"sb3_dora.learners.{p.stem}".removesuffix(".__init__") for p in sorted(learners.glob("*.py"))]
+    seen: dict[str, set[str]] = {}
+    while todo:
+        module = todo.pop()
+        if module in seen or (path := _module_file(module)) is None:
+            continue
+        seen[module] = _package_imports(path, module)
+        todo += sorted(seen[module] - {"sb3_dora"})
+    assert "sb3_dora.learners.dynamics" in seen and "sb3_dora.offline" in seen  # the graph was followed
+    bad = {
+        m: sorted(i for i in imported if i == "sb3_dora" or i.startswith("sb3_dora.dora"))
+        for m, imported in seen.items()
+    }
+    assert not {m: i for m, i in bad.items() if i}, "modules reached from the learners that import sb3_dora.dora"
+
+
+def _members(protocol: type) -> list[str]:
+    return [name for name in vars(protocol) if not name.startswith("_")]
+
+
+class _Only:
+    """``target`` seen through ``names`` only: any other attribute read, and any attribute set, fails by name."""
+
+    def __init__(self, target: Any, names: list[str], what: str, wrap: dict[str, Any] | None = None) -> None:
+        object.__setattr__(self, "_target", target)
+        object.__setattr__(self, "_names", names)
+        object.__setattr__(self, "_what", what)
+        object.__setattr__(self, "_wrap", wrap or {})
+
+    def __getattr__(self, name: str) -> Any:
+        if name not in self._names:
+            raise AttributeError(f"a learner read {self._what}.{name}, which {self._what}'s protocol does not name")
+        value = getattr(self._target, name)
+        return self._wrap[name](value) if name in self._wrap else value
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        raise AttributeError(f"a learner set {self._what}.{name}: the host's attributes are not the learner's to set")
+
+    def __len__(self) -> int:
+        return len(self._target)
+
+
+def test_dora_is_a_learner_host_with_public_names_only(random_collected: Path) -> None:
+    model = DORA(dataset=random_collected, **{**TINY_DORA, "encoder_steps": 0})
+    assert all(not name.startswith("_") for name in _members(LearnerHost))
+    for protocol, target in ((LearnerHost, model), (LearnerPolicy, model.policy), (LearnerActor, model.policy.actor)):
+        # On the class (a property such as SB3's logger, which reads an attribute set at the first learn) or on the
+        # object (an attribute, a torch submodule).
+        missing = [name for name in _members(protocol) if not (hasattr(type(target), name) or hasattr(target, name))]
+        assert not missing, f"{type(target).__name__} lacks {protocol.__name__}'s {missing}"
+    # The public names give what the private attributes store (saved models keep the private ones).
+    assert model.rng is model._rng and model.resolved_target_entropy == model._target_entropy == -1.0
+    assert model.critics() == (model.policy.critic, model.policy.critic_target)
+    model._learner_setup_state = {"epoch": 1}
+    assert model.pop_learner_setup_state() == {"epoch": 1} and model.pop_learner_setup_state() is None
+
+
+@pytest.mark.parametrize(
+    ("learner", "learner_kwargs"),
+    [
+        ("cql", dict(cql_n_actions=2)),
+        ("edac", dict(n_critics=3)),
+        (
+            "combo",
+            dict(rollout_batch_size=16, rollout_length=2, rollout_freq=2, dynamics_hidden=[8], dynamics_max_epochs=1),
+        ),
+    ],
+)
+def test_the_learners_use_only_what_learner_host_names(
+    learner: str, learner_kwargs: dict, random_collected: Path
+) -> None:
+    # Each learner's whole life (its networks' initialisation, its setup, its steps) through a host that has only
+    # the protocol's names, the policy and the actor only theirs.
+    model = DORA(
+        dataset=random_collected,
+        learner=learner,
+        learner_kwargs=learner_kwargs,
+        encoder_steps=0,
+        batch_size=16,
+        policy_kwargs=dict(net_arch=[8]),
+        seed=0,
+        device="cpu",
+    )
+    model.train_encoder(0)
+    labels = model._label_transitions()
+    actor = partial(_Only, names=_members(LearnerActor), what="host.policy.actor")
+    policy = partial(_Only, names=_members(LearnerPolicy), what="host.policy", wrap={"actor": actor})
+    dataset = partial(_Only, names=["env_id"], what="host.dataset")
+    host = _Only(model, _members(LearnerHost), "host", wrap={"policy": policy, "dataset": dataset})
+    learner_object = make_learner(learner, learner_kwargs)
+    learner_object.init_networks(host)
+    learner_object.setup(host, labels)
+    for _ in range(3):
+        logs = learner_object.update(host, model._sample_batch(labels))
+        model.num_timesteps += 1
+    assert all(math.isfinite(float(v)) for v in logs.values())
+
+
+# ------------------------------------------------------------ CQL's hyperparameters: their earlier form
+
+
+def test_former_cql_arguments_are_upgraded_into_learner_kwargs() -> None:
+    with pytest.warns(DeprecationWarning, match=r"moved into learner_kwargs: cql_weight=3.0, cql_n_actions=4"):
+        upgraded = upgrade_learner_arguments({"cql_weight": 3.0, "cql_n_actions": 4, "batch_size": 64})
+    assert upgraded == {"batch_size": 64, "learner_kwargs": {"cql_weight": 3.0, "cql_n_actions": 4}}
+    # COMBO takes them too, beside its own; EDAC never used them: dropped, and said so.
+    combo = {"learner": "combo", "learner_kwargs": {"rollout_length": 2}, "authors_cql_logsumexp": True}
+    with pytest.warns(DeprecationWarning):
+        upgraded = upgrade_learner_arguments(combo)
+    assert upgraded["learner_kwargs"] == {"rollout_length": 2, "authors_cql_logsumexp": True}
+    with pytest.warns(DeprecationWarning, match=r"dropped, as learner 'edac' does not take \(and never used\) them"):
+        upgraded = upgrade_learner_arguments({"learner": "edac", "learner_kwargs": {"eta": 1.0}, "cql_n_actions": 4})
+    assert upgraded == {"learner": "edac", "learner_kwargs": {"eta": 1.0}}
+    # A layer of a config that does not name its learner: the one it is for.
+    with pytest.warns(DeprecationWarning):
+        assert upgrade_learner_arguments({"cql_weight": 1.0}, learner="edac") == {}
+    # Today's form: unchanged, no warning; the same value in both places is no clash.
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        today = {"learner_kwargs": {"cql_weight": 3.0}, "gamma": 0.9}
+        assert upgrade_learner_arguments(today) == today and upgrade_learner_arguments(today) is not today
+        assert upgrade_learner_arguments({**today, "cql_weight": 3.0}, warn=False) == today
+
+
+def test_a_cql_argument_given_in_both_forms_with_two_values_is_refused(random_collected: Path) -> None:
+    with pytest.raises(
+        ValueError,
+        match=r"DORA got cql_weight=3.0 and learner_kwargs cql_weight=5.0: .* learner "
+        r"'cql' now, set in learner_kwargs only; remove the top-level cql_weight",
+    ):
+        upgrade_learner_arguments({"cql_weight": 3.0, "learner_kwargs": {"cql_weight": 5.0}})
+    with pytest.raises(ValueError, match=r"DORA got cql_n_actions=4 and learner_kwargs cql_n_actions=2"):
+        DORA(dataset=random_collected, cql_n_actions=4, learner_kwargs=dict(cql_n_actions=2))
+
+
+def test_the_former_keywords_train_the_same_model(random_collected: Path) -> None:
+    base = dict(encoder_steps=5, batch_size=32, policy_kwargs=dict(net_arch=[16]), seed=0, device="cpu")
+    with pytest.warns(DeprecationWarning, match=r"DORA\(cql_weight=..., cql_n_actions=...\) is deprecated"):
+        former = DORA(dataset=random_collected, cql_weight=2.0, cql_n_actions=3, **base)
+    assert (former._learner.cql_weight, former._learner.cql_n_actions) == (2.0, 3)
+    assert not any(hasattr(former, key) for key in ("cql_weight", "cql_temperature", "cql_n_actions"))
+    former.learn(4)  # before the next model is built: each build seeds torch's global generator again
+    today = DORA(dataset=random_collected, learner_kwargs=dict(cql_weight=2.0, cql_n_actions=3), **base).learn(4)
+    assert former.learner_kwargs == today.learner_kwargs == {"cql_weight": 2.0, "cql_n_actions": 3}
+    a, b = former.policy.state_dict(), today.policy.state_dict()
+    assert all(th.equal(a[k], b[k]) for k in a)
+
+
+def test_inherited_learner_kwargs_keep_what_the_methods_learner_takes() -> None:
+    shared = {"learner_kwargs": {"cql_n_actions": 4, "cql_weight": 2.0}}  # written for the default learner, CQL
+    assert inherited_learner_kwargs(shared, "cql") == {"cql_n_actions": 4, "cql_weight": 2.0}
+    assert inherited_learner_kwargs(shared, "combo") == {"cql_n_actions": 4, "cql_weight": 2.0}
+    assert inherited_learner_kwargs(shared, "edac") == {}
+    # A key neither learner takes (a typo) stays, for the method's learner to refuse it by name.
+    assert inherited_learner_kwargs({"learner_kwargs": {"cql_wieght": 1.0}}, "edac") == {"cql_wieght": 1.0}
+    assert inherited_learner_kwargs({"learner": "edac", "learner_kwargs": {"eta": 2.0}}, "cql") == {}
+
+
+def _rewrite_data(source: Path, target: Path, change) -> None:
+    """Copy an SB3 zip, its JSON ``data`` changed by ``change(data)``: a file of an earlier form."""
+    with zipfile.ZipFile(source) as old, zipfile.ZipFile(target, "w") as new:
+        for item in old.infolist():
+            content = old.read(item.filename)
+            if item.filename == "data":
+                data = json.loads(content)
+                change(data)
+                content = json.dumps(data).encode()
+            new.writestr(item, content)
+
+
+def _as_saved_before(data: dict) -> None:
+    """A zip's data as the code before the move wrote it: CQL's four as DORA's attributes, never in
+    learner_kwargs (that code refused them there)."""
+    learner_kwargs = data["learner_kwargs"]
+    for key, default in (("cql_weight", 5.0), ("cql_temperature", 1.0), ("cql_n_actions", 10)):
+        data[key] = learner_kwargs.pop(key, default)
+    data["authors_cql_logsumexp"] = learner_kwargs.pop("authors_cql_logsumexp", False)
+
+
+@pytest.mark.parametrize(
+    ("learner", "learner_kwargs"),
+    [
+        ("cql", dict(cql_weight=2.0, cql_n_actions=3)),
+        ("edac", dict(n_critics=3)),
+        (
+            "combo",
+            dict(rollout_batch_size=16, rollout_length=2, dynamics_hidden=[8], dynamics_max_epochs=1, cql_n_actions=2),
+        ),
+    ],
+)
+def test_a_model_saved_with_cql_arguments_as_doras_loads_and_trains_on_the_same(
+    learner: str, learner_kwargs: dict, random_collected: Path, tmp_path: Path
+) -> None:
+    base = dict(encoder_steps=5, batch_size=32, policy_kwargs=dict(net_arch=[16]), seed=0, device="cpu")
+    model = DORA(dataset=random_collected, learner=learner, learner_kwargs=learner_kwargs, **base).learn(3)
+    model.save(tmp_path / "today.zip")
+    _rewrite_data(tmp_path / "today.zip", tmp_path / "before.zip", _as_saved_before)
+    with zipfile.ZipFile(tmp_path / "before.zip") as archive:
+        assert json.loads(archive.read("data"))["cql_weight"] == learner_kwargs.get("cql_weight", 5.0)
+    today, before = (DORA.load(tmp_path / f"{name}.zip", dataset=random_collected) for name in ("today", "before"))
+    expected = dict(learner_kwargs)
+    if learner != "edac":  # the four, as the code before gave them to CQL and COMBO (EDAC never took them)
+        expected = {"cql_weight": 5.0, "cql_temperature": 1.0, "cql_n_actions": 10, "authors_cql_logsumexp": False}
+        expected.update(learner_kwargs)
+    assert before.learner_kwargs == expected
+    assert vars(before._learner).keys() == vars(today._learner).keys()
+    assert {k: v for k, v in vars(before._learner).items() if not k.startswith("_") and k != "dynamics"} == {
+        k: v for k, v in vars(today._learner).items() if not k.startswith("_") and k != "dynamics"
+    }
+    assert not any(key in vars(before) for key in ("cql_weight", "cql_n_actions", "authors_cql_logsumexp"))
+    for loaded in (today, before):
+        loaded.learn(3, reset_num_timesteps=False)
+    a, b = today.get_parameters(), before.get_parameters()
+    assert a.keys() == b.keys()
+    for name in a:
+        if name == "policy" or name == "dynamics":
+            assert all(th.equal(a[name][k], b[name][k]) for k in a[name]), name

@@ -38,7 +38,7 @@ def test_minari_storage_is_readable_by_minari(tmp_path: Path) -> None:
     from minari import MinariDataset
 
     folder = _write(tmp_path, "minari")
-    dataset = MinariDataset(str((folder / "minari").resolve()))
+    dataset = MinariDataset(str((folder / "data").resolve()))
     assert dataset.total_episodes == 2 and dataset.total_steps == 8
     episode = next(dataset.iterate_episodes())
     assert episode.observations.shape == (4, 2) and episode.terminations[-1]
@@ -80,7 +80,7 @@ def test_missing_files(tmp_path: Path) -> None:
 @pytest.mark.parametrize("storage", ["minari", "npz"])
 def test_truncated_files(tmp_path: Path, storage: str) -> None:
     folder = _write(tmp_path, storage)
-    data = folder / NPZ_FILE if storage == "npz" else folder / "minari" / "main_data.hdf5"
+    data = folder / NPZ_FILE if storage == "npz" else folder / "data" / "main_data.hdf5"
     data.write_bytes(data.read_bytes()[: data.stat().st_size // 2])
     with pytest.raises(DatasetError, match="truncated or damaged"):
         load_task_dataset(folder)

@@ -24,50 +24,34 @@ import json
 import os
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import pandas as pd
 
-from sb3_dora import pipeline
 from sb3_dora.backends import DEFAULT_THREADS, make_backend
-from sb3_dora.config import check_name, default_config_path, path_inside, read_yaml_mapping
+from sb3_dora.config import path_inside
+from sb3_dora.pipeline.report import curves_section
+from sb3_dora.pipeline.run_folder import prepare_run, write_csv, write_text_atomic
+from sb3_dora.pipeline.settings import (
+    EXPERIMENT_KEYS,
+    FIGURE_KINDS,
+    VARIANT_DATA_KEYS,
+    VARIANT_KEYS,
+    _read,
+    check_method_arguments,
+    check_report_requirements,
+    load_experiments,
+    load_methods,
+    load_variants,
+    merge,
+    method_data,
+    method_settings,
+    resolve_settings,
+)
+from sb3_dora.pipeline.stages import STAGES, execute, tracking_of
 
-#: Keys of an experiment in ``experiments.yml``.
-EXPERIMENT_KEYS = {"title", "source", "claim", "protocols", "variants", "requires", "figure", "paper"}
-#: Keys of a variant.
-VARIANT_KEYS = {"method", "settings", "data"}
-#: Keys of a variant's ``data:`` (``n_tasks`` becomes ``tasks`` when the experiment is resolved).
-VARIANT_DATA_KEYS = {*pipeline.DATA_KEYS, "n_tasks"}
-#: The figures an experiment may draw.
-FIGURE_KINDS = ("curve", "bars", "latent")
-
-
-def _read(path: str | os.PathLike | None) -> tuple[Path, dict[str, Any]]:
-    path = Path(path) if path is not None else default_config_path("experiments")
-    content = read_yaml_mapping(path, "experiments file")
-    for key, what in (("experiments", "experiment"), ("variants", "variant")):
-        if not isinstance(content.get(key) or {}, dict):
-            raise ValueError(f"{path}: {key}: must be a mapping of names to entries.")
-        for name in content.get(key) or {}:
-            check_name(name, what, path)  # each becomes a file or folder of the run (NAME.md, models/VARIANT/)
-    return path, content
-
-
-def load_experiments(path: str | os.PathLike | None = None) -> dict[str, dict[str, Any]]:
-    """The experiments of an experiments file.
-
-    :param path: an experiments.yml, default the packaged ``zoo_configs/experiments.yml``
-    :return: experiment name -> its entry (``title``, ``protocols``, ``variants``, ``paper``, ...)
-    """
-    return dict(_read(path)[1].get("experiments") or {})
-
-
-def load_variants(path: str | os.PathLike | None = None) -> dict[str, dict[str, Any]]:
-    """The named variants of an experiments file (a registry method not listed there is a variant as it is).
-
-    :return: variant name -> ``method``, ``settings``, ``data``
-    """
-    return dict(_read(path)[1].get("variants") or {})
+if TYPE_CHECKING:
+    from sb3_dora.tracking import Tracking
 
 
 def _data_spec(name: str, data: dict[str, Any], collected: list[int], train_tasks: int) -> dict[str, Any] | None:
@@ -106,7 +90,7 @@ def _identity(settings: dict[str, Any], method: str, entries: dict[str, Any]) ->
     give the same files."""
     run = {**settings, "methods": {method: entries}}
     return json.dumps(
-        [entries.get("algorithm", "dora"), pipeline.method_settings(run, method), pipeline.method_data(run, method)],
+        [entries.get("algorithm", "dora"), method_settings(run, method), method_data(run, method)],
         sort_keys=True,
     )
 
@@ -130,8 +114,8 @@ def resolve_experiment(
     :param config: a dora.yml, default the packaged one
     :param experiments: an experiments.yml, default the packaged one
     :param precision: ``"float32"`` or ``"bfloat16"`` for every training
-    :param device: the trainings' device (:func:`sb3_dora.pipeline.check_device`)
-    :return: the settings (:func:`sb3_dora.pipeline.resolve_settings`; ``methods`` holds the variants that are
+    :param device: the trainings' device (:func:`sb3_dora.check_device`)
+    :return: the settings (:func:`sb3_dora.resolve_settings`; ``methods`` holds the variants that are
         trained), ``trained_as`` (each variant -> the method of the run whose results are its own) and the
         experiment's entry
     :raises ValueError: for an unknown experiment, variant, method or protocol, or data the preset does not
@@ -156,7 +140,7 @@ def resolve_experiment(
     if figure and figure.get("kind") not in FIGURE_KINDS:
         raise ValueError(f"Experiment {name!r}: figure kind must be one of {', '.join(FIGURE_KINDS)}.")
 
-    registry = pipeline.load_methods(config)
+    registry = load_methods(config)
     named = dict(content.get("variants") or {})
     definitions = {}
     for variant in spec.get("variants") or []:
@@ -179,7 +163,9 @@ def resolve_experiment(
         raise ValueError(f"Experiment {name!r} names no variant.")
 
     methods = list(dict.fromkeys(d["method"] for d in definitions.values()))
-    settings = pipeline.resolve_settings(env_id, preset, seeds, config, methods, precision, device)
+    settings = resolve_settings(
+        env_id=env_id, preset=preset, seeds=seeds, config=config, methods=methods, precision=precision, device=device
+    )
     evaluate = settings["evaluate"]
     evaluate["protocols"] = [*evaluate["protocols"], *(p for p in protocols if p not in evaluate["protocols"])]
     collect_tasks = settings["collect"].get("tasks")
@@ -199,7 +185,7 @@ def resolve_experiment(
     trained: dict[str, dict[str, Any]] = {}
     trained_as: dict[str, str] = {}
     for variant, definition in definitions.items():
-        entries = pipeline.merge(bases[definition["method"]], definition.get("settings") or {})
+        entries = merge(bases[definition["method"]], definition.get("settings") or {})
         data = _data_spec(variant, definition.get("data") or {}, collected, N_TASKS)
         if data is not None:
             entries["data"] = data
@@ -208,7 +194,7 @@ def resolve_experiment(
         trained[trained_as[variant]] = entries_of[trained_as[variant]]
     settings["methods"] = trained
     for variant in trained:
-        pipeline.check_method_arguments(settings, variant, f"Experiment {name!r}, variant {variant!r}")
+        check_method_arguments(settings, variant, f"Experiment {name!r}, variant {variant!r}")
     return settings, trained_as, spec
 
 
@@ -353,14 +339,14 @@ def experiment_report(out: Path, name: str, settings: dict[str, Any], trained_as
     """
     results = pd.read_csv(out / "results.csv")
     table = experiment_table(results, spec, trained_as, settings["env_id"])
-    pipeline._write_csv(table.assign(experiment=name), path_inside(out, f"{name}.csv"))
+    write_csv(table.assign(experiment=name), path_inside(out, f"{name}.csv"))
     diagnostics_file = out / "diagnostics.json"
     diagnostics = json.loads(diagnostics_file.read_text()) if diagnostics_file.is_file() else {}
     figure_lines = _figure(out, name, spec, table, settings["env_id"])
     methods = list(dict.fromkeys(trained_as.values()))
-    figure_lines += pipeline.curves_section(out, settings, settings["seeds"], methods, name=f"{name}_curves")
+    figure_lines += curves_section(out, settings, settings["seeds"], methods, name=f"{name}_curves")
     markdown = experiment_markdown(name, spec, table, settings, diagnostics, figure_lines)
-    return pipeline._write_atomic(path_inside(out, f"{name}.md"), markdown)
+    return write_text_atomic(path_inside(out, f"{name}.md"), markdown)
 
 
 def run_experiment(
@@ -379,6 +365,7 @@ def run_experiment(
     precision: str | None = None,
     checkpoint: dict[str, Any] | None = None,
     device: str | None = None,
+    track: Tracking | None = None,
 ) -> Path:
     """Run one experiment: collect (once), train and evaluate every variant not done yet, report.
 
@@ -397,19 +384,30 @@ def run_experiment(
     :param precision: ``"float32"`` or ``"bfloat16"``
     :param checkpoint: ``every_steps`` / ``every_minutes`` of the trainings' checkpoints
     :param device: the trainings' device, ``auto`` (default: the config's), ``cpu``, ``cuda`` or ``cuda:N``
+    :param track: send each training's metrics to a W&B run (:class:`~sb3_dora.tracking.Tracking`; its group
+        default the run folder's name), or None
     :return: the path of ``out/NAME.md``
     """
     settings, trained_as, spec = resolve_experiment(name, env_id, preset, seeds, config, experiments, precision, device)
-    pipeline.check_report_requirements(settings)
+    check_report_requirements(settings)
+    track = tracking_of(out, track)  # fails here when wandb is missing
     runner = make_backend(backend, n_jobs, threads, ray_address)  # fails here when Ray is missing
-    out = pipeline.prepare_run(out, settings)
-    pipeline.collect_stage(out, settings, n_jobs=n_jobs, progress_bar=progress_bar, backend=runner)
-    pipeline.run_stages(out, settings, pipeline.RUN_STAGES, runner, progress_bar, checkpoint)
-    pipeline.report_stage(out, settings)
+    out = prepare_run(out, settings)
+    execute(
+        out,
+        settings,
+        STAGES,
+        backend=runner,
+        n_jobs=n_jobs,
+        progress_bar=progress_bar,
+        checkpoint=checkpoint,
+        track=track,
+    )
     return experiment_report(out, name, settings, trained_as, spec)
 
 
 __all__ = [
+    "experiment_markdown",
     "experiment_report",
     "experiment_table",
     "load_experiments",

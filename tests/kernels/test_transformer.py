@@ -9,8 +9,8 @@ import torch as th
 import torch.nn.functional as F
 from torch import nn
 
-from sb3_dora.promptdt.dropout import CpuDropout, keep_mask
-from sb3_dora.promptdt.layers import CpuTransformerEncoderLayer
+from sb3_dora.kernels.dropout import CpuDropout, keep_mask
+from sb3_dora.kernels.transformer import CpuTransformerEncoderLayer
 
 WIDTH, INNER, BATCH, LENGTH = 16, 32, 3, 7
 

@@ -234,7 +234,7 @@ def test_rerun_with_other_settings_is_refused(collected: Path, tiny_sac_config: 
             collected,
             tasks=[0],
             transitions=300,
-            config=Path(__file__).parents[1] / "zoo_configs" / "sac.yml",
+            config=Path(__file__).parents[2] / "zoo_configs" / "sac.yml",
         )
 
 

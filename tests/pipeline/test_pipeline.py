@@ -15,13 +15,6 @@ from sb3_dora import DORA, pipeline
 from sb3_dora.cli import main
 
 
-@pytest.fixture(scope="module")
-def finished_run(tiny_config: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    out = tmp_path_factory.mktemp("run")
-    pipeline.run(out, preset="tiny", config=tiny_config, n_jobs=1, progress_bar=False)
-    return out
-
-
 def test_a_run_writes_every_stage(finished_run: Path) -> None:
     out = finished_run
     settings = json.loads((out / "run.json").read_text())
@@ -97,18 +90,18 @@ def test_stage_subcommands_and_refused_settings(
 
 def test_bad_presets_are_named(tiny_config: Path) -> None:
     with pytest.raises(ValueError, match=r"Unknown preset 'huge'.*defines tiny"):
-        pipeline.resolve_settings(None, "huge", config=tiny_config)
+        pipeline.resolve_settings(preset="huge", config=tiny_config)
     packaged = pipeline.load_presets()
     assert {"quickstart", "cpu", "paper"} <= set(packaged)
     with pytest.raises(ValueError, match="names no env"):
-        pipeline.resolve_settings(None, "paper")
-    paper = pipeline.resolve_settings("DoraCheetahGravity-v0", "paper")
+        pipeline.resolve_settings(preset="paper")
+    paper = pipeline.resolve_settings(env_id="DoraCheetahGravity-v0", preset="paper")
     assert paper["dora"]["beta"] == 0.2 and paper["dora"]["encoder_steps"] == 2_000_000
     assert paper["seeds"] == [0, 1, 2, 3, 4]
     for name in packaged:  # every packaged preset resolves, with its own env or one given
-        settings = pipeline.resolve_settings("DoraPendulumActuator-v0" if name == "paper" else None, name)
+        settings = pipeline.resolve_settings(env_id="DoraPendulumActuator-v0" if name == "paper" else None, preset=name)
         assert settings["n_timesteps"] > 0 and settings["methods"]
-    shared = pipeline.resolve_settings(None, "context-value-shared")
+    shared = pipeline.resolve_settings(preset="context-value-shared")
     assert shared["collect"]["design"] == "shared" and shared["curve"]["eval_every_steps"] == 2000
 
 
@@ -132,7 +125,7 @@ def test_a_typo_in_a_preset_is_named_before_any_work(
     out = tmp_path / "run"
     assert main(["run", "--preset", "tiny", "--config", str(config), "--out", str(out), "--no-progress"]) == 1
     with pytest.raises(ValueError, match=message):
-        pipeline.resolve_settings(None, "tiny", config=config)
+        pipeline.resolve_settings(preset="tiny", config=config)
     assert not out.exists()  # refused before anything was written
 
 
@@ -215,10 +208,10 @@ def test_the_table7_section_sets_the_papers_values_beside_ours() -> None:
         {"env_id": "DoraPendulumGravity-v0", "method": m, "protocol": "ns50", "seed": s, "normalized_return": v}
         for m, s, v in [("dora", 0, 80.0), ("dora", 1, 90.0), ("dora-edac", 0, 50.0), ("cql", 0, 10.0)]
     ]
-    lines = pipeline._learner_table(pd.DataFrame(rows), "DoraPendulumGravity-v0")
+    lines = pipeline.report._learner_table(pd.DataFrame(rows), "DoraPendulumGravity-v0")
     assert "| dora | 85.0 +- 7.1 | 97.1 +- 16.9 |" in lines and "| dora-edac | 50.0 +- 0.0 | 93.1 +- 15.3 |" in lines
     assert not any("cql" in line for line in lines)
-    assert pipeline._learner_table(pd.DataFrame(rows[:2]), "DoraPendulumGravity-v0") == []  # one learner: none
+    assert pipeline.report._learner_table(pd.DataFrame(rows[:2]), "DoraPendulumGravity-v0") == []  # one learner: none
 
 
 def test_an_interrupted_training_goes_on_from_its_checkpoint(
@@ -273,44 +266,48 @@ def test_a_missing_optional_package_is_named_before_any_work(
     monkeypatch.setattr(
         importlib.util, "find_spec", lambda name, *a: None if name == "sklearn" else find_spec(name, *a)
     )
-    settings = pipeline.resolve_settings(None, "tiny", config=tiny_config)
+    settings = pipeline.resolve_settings(preset="tiny", config=tiny_config)
     pipeline.check_report_requirements(settings)
     with pytest.raises(ValueError, match=r"sklearn for the t-SNE.*sb3-dora\[plots\]"):
         pipeline.check_report_requirements(
-            pipeline.resolve_settings(None, "tiny", config=tiny_config, methods=["focal"])
+            pipeline.resolve_settings(preset="tiny", config=tiny_config, methods=["focal"])
         )
 
 
 def test_the_device_reaches_every_training_and_a_gpu_asks_ray_for_one(tmp_path: Path) -> None:
     methods = ["dora", "promptdt"]
-    settings = pipeline.resolve_settings(None, "quickstart", methods=methods, device="cuda:1")
+    settings = pipeline.resolve_settings(preset="quickstart", methods=methods, device="cuda:1")
     assert {pipeline.method_settings(settings, m)["device"] for m in methods} == {"cuda:1"}
     assert {job.gpus for job in pipeline.stage_jobs(tmp_path, settings, ["train"])} == {1.0}
     for device in ("cpu", "auto"):
-        settings = pipeline.resolve_settings(None, "quickstart", methods=methods, device=device)
+        settings = pipeline.resolve_settings(preset="quickstart", methods=methods, device=device)
         assert {job.gpus for job in pipeline.stage_jobs(tmp_path, settings, ["train"])} == {0.0}
-    assert "device" not in pipeline.resolve_settings(None, "quickstart")["dora"]  # the config's, SB3's auto
+    assert "device" not in pipeline.resolve_settings(preset="quickstart")["dora"]  # the config's, SB3's auto
     with pytest.raises(ValueError, match="Unknown device 'gpu0': use auto, cpu, cuda or cuda:N"):
-        pipeline.resolve_settings(None, "quickstart", device="gpu0")
+        pipeline.resolve_settings(preset="quickstart", device="gpu0")
 
 
 def test_a_methods_per_env_entries_apply_to_that_env_only() -> None:
     for env_id, n_critics in (("DoraHopperGravity-v0", 50), ("DoraCheetahGravity-v0", 10)):
-        settings = pipeline.resolve_settings(env_id, "quickstart", methods=["dora-edac"])
+        settings = pipeline.resolve_settings(env_id=env_id, preset="quickstart", methods=["dora-edac"])
         kwargs = pipeline.method_settings(settings, "dora-edac")
         assert kwargs["learner"] == "edac" and kwargs["learner_kwargs"] == {"n_critics": n_critics, "eta": 1.0}
         assert "per_env" not in kwargs and kwargs["batch_size"] == 128  # the preset's entries stay
 
 
 def test_a_presets_method_overrides_apply_to_the_methods_that_run() -> None:
-    settings = pipeline.resolve_settings(None, "quickstart", methods=["dora", "dora-combo"])
+    settings = pipeline.resolve_settings(preset="quickstart", methods=["dora", "dora-combo"])
     combo = pipeline.method_settings(settings, "dora-combo")["learner_kwargs"]
     assert combo["rollout_batch_size"] == 5000 and combo["real_ratio"] == 0.5  # replaced, and kept
-    assert "learner_kwargs" not in pipeline.method_settings(settings, "dora")
+    cql = {"cql_weight": 5.0, "cql_temperature": 1.0, "cql_n_actions": 4}  # the env's, with the preset's
+    assert pipeline.method_settings(settings, "dora")["learner_kwargs"] == cql
+    assert {k: combo[k] for k in cql} == cql  # COMBO's conservative term takes CQL's; EDAC none (above)
     # Prompt-DT's own budget replaces the run's CQL steps for it alone.
-    promptdt = pipeline.method_settings(pipeline.resolve_settings(None, "quickstart", methods=["promptdt"]), "promptdt")
+    promptdt = pipeline.method_settings(
+        pipeline.resolve_settings(preset="quickstart", methods=["promptdt"]), "promptdt"
+    )
     assert promptdt["n_timesteps"] == 5000 and promptdt["context_len"] == 10 and "beta" not in promptdt
-    walker = pipeline.resolve_settings("DoraWalkerGravity-v0", "quickstart", methods=["dora-combo"])
+    walker = pipeline.resolve_settings(env_id="DoraWalkerGravity-v0", preset="quickstart", methods=["dora-combo"])
     assert pipeline.method_settings(walker, "dora-combo")["learner_kwargs"]["rollout_length"] == 1
 
 
@@ -332,7 +329,7 @@ def test_no_latency_where_tasks_change_more_often_than_the_history_length() -> N
     short, long = SimpleNamespace(history_len=4), SimpleNamespace(history_len=16)
     assert pipeline.seed_diagnostics(short, trace, None)["latency_ns10"]["changes"] == 5
     assert pipeline.seed_diagnostics(long, trace, None) == {"latency_ns10": None}  # no window lies in one task
-    assert pipeline._diagnostic_cell(None) == "-"
+    assert pipeline.report._diagnostic_cell(None) == "-"
 
 
 #: The tiny preset on the shared behaviour design, with learning curves, for cql and oracle.
@@ -416,39 +413,3 @@ def test_a_run_with_curves_on_shared_behaviour_data(tmp_path: Path) -> None:
     config.write_text(TINY_DORA_YAML + CURVES_PRESET.replace("design: shared", "design: per-task"))
     with pytest.raises(ValueError, match=r"differ in: collect"):
         pipeline.run(out, preset="tiny-curves", config=config, n_jobs=1, progress_bar=False)
-
-
-def test_a_model_exported_in_rl_zoo3s_layout_loads_back_and_replays(
-    finished_run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
-) -> None:
-    pytest.importorskip("rl_zoo3", reason='the rl-zoo3 integration is an extra: pip install "sb3-dora[zoo]"')
-    import yaml
-
-    from sb3_dora.export import load_exported
-    from sb3_dora.zoo import main as zoo
-
-    env = "DoraPendulumGravity-v0"
-    shared = tmp_path / "shared"
-    zoo(["export", "--run", str(finished_run), "--method", "dora", "--seed", "0", "--out", str(shared)])
-    folder = shared / "dora" / f"{env}_1"
-    assert sorted(p.name for p in folder.iterdir()) == sorted([f"{env}.zip", env, "README.md", "results.csv"])
-    config = yaml.safe_load((folder / env / "config.yml").read_text())  # plain YAML: no tags, no objects
-    assert config["method"] == "dora" and config["seed"] == 0 and config["encoder_steps"] == 40
-    card = (folder / "README.md").read_text()
-    assert card.startswith("---\nlibrary_name: stable-baselines3\n") and "sb3-dora" in card
-    results = pd.read_csv(folder / "results.csv")
-    assert set(results["seed"]) == {0} and set(results["method"]) == {"dora"}
-    iid = results.loc[results["protocol"] == "iid", "normalized_return"].mean()
-    assert f"| iid | {int((results['protocol'] == 'iid').sum())} | {iid:.1f} |" in card
-
-    original, loaded = DORA.load(pipeline.model_path(finished_run, "dora", 0)), load_exported(shared)
-    obs = np.linspace(-0.5, 0.5, original.observation_space.shape[0], dtype=np.float32)[None]
-    assert np.array_equal(original.predict(obs, deterministic=True)[0], loaded.predict(obs, deterministic=True)[0])
-    assert isinstance(load_exported(folder), DORA)
-    capsys.readouterr()
-    zoo(["enjoy", "--env", env, "-f", str(shared), "--exp-id", "1", "--no-render", "-n", "60", "--device", "cpu"])
-    assert "Mean reward" in capsys.readouterr().out  # rl-zoo3's replay of the exported folder
-    with pytest.raises(SystemExit, match=r"no trained model of method 'nope'.*sb3-dora train --out"):
-        zoo(["export", "--run", str(finished_run), "--method", "nope", "--out", str(tmp_path / "x")])
-    with pytest.raises(ValueError, match="holds 0 exported models"):
-        load_exported(tmp_path)

@@ -12,10 +12,11 @@ import pandas as pd
 import pytest
 
 import nonstationary_envs
-from sb3_dora import DORA, experiments, pipeline
+from sb3_dora import DORA, pipeline
 from sb3_dora.cli import main
 from sb3_dora.data.dataset import MultiTaskDataset
 from sb3_dora.evaluation import PROTOCOLS
+from sb3_dora.pipeline import experiments
 
 #: A study of the test's own on the tiny preset of conftest's dora.yml (tasks 0 and 9).
 TINY_EXPERIMENTS_YAML = """

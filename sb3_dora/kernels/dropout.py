@@ -2,22 +2,22 @@
 training step drawing dropout masks there.
 
 On a CPU, ``torch.nn.functional.dropout`` draws its mask with ``bernoulli_``, one draw from the generator per
-element: 38-52 ms for the ``(160, 84, 512)`` activations of Prompt-DT's feed-forward layers at the reference's
-sizes, where the matmuls around them take a few ms. The generator is the cost, not the arithmetic. One 64-bit
-draw holds four 16-bit integers; each has 15 random bits once its top bit is cleared, and each becomes one
-element's keep bit by comparing it with ``round(p * 2**15)``. That takes a quarter of the draws, and on a CPU
-the draws come from NumPy's ``PCG64DXSM``, 2-4x as fast per 64 bits as torch's generator there
-(:func:`_random_levels`).
+element: for the ``(160, 84, 512)`` activations of Prompt-DT's feed-forward layers at the reference's sizes that
+takes longer than the matmuls around them. The generator is the cost, not the arithmetic. One 64-bit draw holds
+four 16-bit integers; each has 15 random bits once its top bit is cleared, and each becomes one element's keep
+bit by comparing it with ``round(p * 2**15)``. That takes a quarter of the draws, and on a CPU the draws come
+from NumPy's ``PCG64DXSM``, faster per 64 bits than torch's generator there (:func:`_random_levels`;
+``benchmarks/promptdt_step.py --draws`` times both).
 
 The mask is applied as an integer ``and`` on the bits of the activations (:func:`keep_bits`), not as a
 multiplication by a boolean or floating mask: on a CPU, converting a boolean mask and multiplying bfloat16 tensors
-each cost several times the integer pass (``tests/test_dropout.py`` checks the values; ``benchmarks/RESULTS.md``
-the times).
+each cost several times the integer pass (``tests/kernels/test_dropout.py`` checks the values;
+``benchmarks/promptdt_step.py`` times the step).
 
 Where it differs from ``nn.Dropout``: the drop probability is ``round(p * 32768) / 32768``, within ``1 / 65536``
 of ``p`` (0.1 becomes 0.100006), the masks come from another sequence of the same seeded generator, and a dropped
 element is ``+0.0`` whatever it was (a dropped NaN too, where ``x * 0`` keeps it). Off a CPU (a GPU's dropout is
-one fused kernel) and in evaluation it is ``nn.Dropout``.
+one fused kernel), in evaluation and with ``SB3_DORA_KERNELS_OFF=cpu_dropout`` it is ``nn.Dropout``.
 """
 
 from __future__ import annotations
@@ -29,7 +29,8 @@ import numpy as np
 import torch as th
 from torch import nn
 
-from sb3_dora.bits import SIGNED_VIEWS
+from sb3_dora import kernels
+from sb3_dora.kernels.bits import SIGNED_VIEWS
 
 #: The keep bits' resolution: 15 random bits per element.
 LEVELS = 1 << 15
@@ -55,7 +56,7 @@ def _random_levels(shape: th.Size | tuple[int, ...], device: th.device | str) ->
     On a CPU the draws are NumPy's ``PCG64DXSM``, seeded by one draw of torch's default generator (so
     ``torch.manual_seed`` and torch's saved generator state decide them, as they decide torch's own dropout):
     it gives 64 bits in a half to a quarter of the time of torch's ``random_``, which is the Mersenne Twister
-    (``benchmarks/RESULTS.md``). Elsewhere they are the device generator's ``random_``.
+    (``benchmarks/promptdt_step.py --draws`` times both). Elsewhere they are the device generator's ``random_``.
     """
     n = math.prod(shape)
     words = (n + 3) // 4
@@ -144,6 +145,8 @@ class CpuDropout(nn.Dropout):
 
     def forward(self, x: th.Tensor) -> th.Tensor:
         if not self.training or self.p == 0 or x.device.type != "cpu" or x.dtype not in SIGNED_VIEWS:
+            return super().forward(x)
+        if not kernels.enabled("cpu_dropout"):
             return super().forward(x)
         bits = keep_bits(x.shape, self.p, x.dtype, x.device)
         return apply_keep_bits(x, bits, dropout_scale(self.p), self.inplace)

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import csv
+import json
 import warnings
+import zipfile
 from pathlib import Path
 from typing import ClassVar
 
@@ -24,6 +26,7 @@ from sb3_dora.data import MultiTaskDataset
 from sb3_dora.data.collect import TransitionRecorder, record_rollouts
 from sb3_dora.data.storage import TaskDataset, build_meta
 from sb3_dora.diagnostics import linear_probe_r2
+from sb3_dora.dora.dora import upgrade_dora_arguments, upgrade_encoder_arguments
 from sb3_dora.offline import PRECISIONS, upload
 
 ENV_ID = "DoraPendulumGravity-v0"
@@ -229,6 +232,7 @@ def test_a_non_finite_observation_is_refused_before_it_enters_the_window(trained
         ({"gamma": 1.5}, r"gamma must be a number >= 0 and <= 1"),
         ({"critic_lr": 0.0}, r"critic_lr must be a number > 0"),
         ({"beta": float("nan")}, r"beta must be a number >= 0"),
+        ({"learner_kwargs": {"cql_weight": -1.0}}, r"learner_kwargs cql_weight=-1.0: cql_weight must be a number >= 0"),
     ],
 )
 def test_a_hyperparameter_out_of_its_range_is_named(random_collected: Path, kwargs: dict, message: str) -> None:
@@ -276,16 +280,84 @@ def test_missing_dataset_is_a_clear_error(trained_dora: DORA, tmp_path: Path) ->
 
 
 def test_authors_variants_train(random_collected: Path) -> None:
-    variants = dict(critic_task_mean_noise=0.005, authors_growing_buffer=True, authors_cql_logsumexp=True)
+    variants = dict(
+        critic_task_mean_noise=0.005, authors_growing_buffer=True, learner_kwargs=dict(authors_cql_logsumexp=True)
+    )
     kwargs = {**TINY_DORA, "encoder_steps": 20}
     kwargs["policy_kwargs"] = dict(
         net_arch=[16], context_encoder_kwargs=dict(authors_distortion=True, authors_debias=True)
     )
     model = DORA(dataset=random_collected, **variants, **kwargs).learn(10)
     assert model.policy.context_encoder.authors_distortion and model.num_timesteps == 10
+    assert model._learner.authors_cql_logsumexp
     assert "task_mean_z" in model._labels
     reference = DORA(dataset=random_collected, **{**TINY_DORA, "encoder_steps": 20}).learn(10)
     assert not np.allclose(model.predict(np.zeros(9))[0], reference.predict(np.zeros(9))[0])
+
+
+def test_the_encoders_hyperparameters_are_doras_and_their_former_place_is_translated(random_collected: Path) -> None:
+    kwargs = dict(encoder_steps=0, seed=0, device="cpu")
+    former_kwargs = dict(net_arch=[16], context_encoder_kwargs=dict(beta=0.3, alpha=0.2, detach_prefix=True))
+    with pytest.warns(DeprecationWarning, match=r"A DoraEncoder's beta, alpha in context_encoder_kwargs is deprecated"):
+        former = DORA(dataset=random_collected, policy_kwargs=former_kwargs, **kwargs)
+    assert (former.beta, former.distortion_alpha) == (0.3, 0.2)
+    assert former.policy_kwargs == {"net_arch": [16], "context_encoder_kwargs": {"detach_prefix": True}}
+    encoder = former.policy.context_encoder
+    assert (encoder.beta, encoder.alpha, encoder.detach_prefix) == (0.3, 0.2, True)
+    # A value in both places: the same is no clash, another is refused (a value left at DORA's default is not
+    # given, so the encoder's wins, as it always did).
+    DORA(dataset=random_collected, beta=0.3, policy_kwargs=dict(context_encoder_kwargs=dict(beta=0.3)), **kwargs)
+    with pytest.raises(
+        ValueError,
+        match=r"DORA got beta=0.5 and context_encoder_kwargs beta=0.3: the encoder's .* "
+        r"remove beta from context_encoder_kwargs",
+    ):
+        DORA(dataset=random_collected, beta=0.5, policy_kwargs=dict(context_encoder_kwargs=dict(beta=0.3)), **kwargs)
+    # Another encoder's keyword of one of these names is that encoder's own: it stays.
+    focal = {"policy_kwargs": {"context_encoder_class": "FocalEncoder", "context_encoder_kwargs": {"alpha": 2}}}
+    assert upgrade_encoder_arguments(focal) == focal
+
+
+def test_a_run_folders_former_settings_are_upgraded_in_one_call() -> None:
+    # As a run.json of before held them: CQL's at the top, and (a user's config) the encoder's in its kwargs.
+    before = {"batch_size": 64, "cql_n_actions": 4, "policy_kwargs": {"context_encoder_kwargs": {"latent_std": 0.4}}}
+    with pytest.warns(DeprecationWarning):
+        today = upgrade_dora_arguments(before)
+    assert today == {"batch_size": 64, "learner_kwargs": {"cql_n_actions": 4}, "latent_std": 0.4, "policy_kwargs": {}}
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert upgrade_dora_arguments(today) == today  # today's form: as it is, silently
+    with pytest.raises(ValueError, match=r"DORA got latent_std=0.5 and context_encoder_kwargs latent_std=0.4"):
+        upgrade_dora_arguments({**before, "latent_std": 0.5})
+
+
+def test_a_model_saved_with_the_encoders_beta_in_its_kwargs_loads_and_trains_on_the_same(
+    random_collected: Path, tmp_path: Path
+) -> None:
+    # The code before let context_encoder_kwargs hold beta, over DORA's own (here its default, 1.0).
+    kwargs = dict(encoder_steps=6, encoder_batch_size=32, beta=0.3, policy_kwargs=dict(net_arch=[16]), seed=0)
+    model = DORA(dataset=random_collected, device="cpu", **kwargs)
+    model.save(tmp_path / "today.zip")  # before its encoder stage: the debias weight acts on the steps after the load
+
+    def before(data: dict) -> None:
+        data["beta"] = 1.0
+        data["policy_kwargs"]["context_encoder_kwargs"] = {"beta": 0.3}
+
+    with zipfile.ZipFile(tmp_path / "today.zip") as old, zipfile.ZipFile(tmp_path / "before.zip", "w") as new:
+        for item in old.infolist():
+            content = old.read(item.filename)
+            if item.filename == "data":
+                data = json.loads(content)
+                before(data)
+                content = json.dumps(data).encode()
+            new.writestr(item, content)
+    today, former = (DORA.load(tmp_path / f"{name}.zip", dataset=random_collected) for name in ("today", "before"))
+    assert former.beta == 0.3 and former.policy.context_encoder.beta == 0.3
+    assert former.policy_kwargs == today.policy_kwargs == {"net_arch": [16]}
+    for loaded in (today, former):
+        loaded.train_encoder(6)
+    a, b = today.policy.state_dict(), former.policy.state_dict()
+    assert all(th.equal(a[k], b[k]) for k in a)
 
 
 ENCODERS = {
@@ -395,16 +467,18 @@ def test_bfloat16_on_a_cpu_without_a_bfloat16_matmul_is_warned_of(
 ) -> None:
     for probe in ("_is_amx_tile_supported", "_is_avx512_bf16_supported"):
         monkeypatch.setattr(th.cpu, probe, lambda: False)
+    # TINY_DORA in today's form: its cql_n_actions among DORA's own would add a DeprecationWarning.
+    tiny = upgrade_dora_arguments(TINY_DORA, warn=False)
     with pytest.warns(UserWarning, match="emulated.*use precision='float32'"):
-        DORA(dataset=random_collected, **TINY_DORA, precision="bfloat16")
+        DORA(dataset=random_collected, **tiny, precision="bfloat16")
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        DORA(dataset=random_collected, **TINY_DORA, precision="float32")  # float32: nothing to warn of
+        DORA(dataset=random_collected, **tiny, precision="float32")  # float32: nothing to warn of
         monkeypatch.setattr(th.cpu, "_is_avx512_bf16_supported", lambda: True)  # AVX-512 BF16 without AMX
-        DORA(dataset=random_collected, **TINY_DORA, precision="bfloat16")
+        DORA(dataset=random_collected, **tiny, precision="bfloat16")
         monkeypatch.delattr(th.cpu, "_is_avx512_bf16_supported")  # a torch that cannot tell: no warning
         monkeypatch.setattr(th.cpu, "_is_amx_tile_supported", lambda: False)
-        DORA(dataset=random_collected, **TINY_DORA, precision="bfloat16")
+        DORA(dataset=random_collected, **tiny, precision="bfloat16")
 
 
 class _DataDependentOps(TorchDispatchMode):

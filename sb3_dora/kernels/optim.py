@@ -7,6 +7,8 @@ from typing import Any
 
 import torch as th
 
+from sb3_dora import kernels
+
 
 def fused_adam(
     parameters: Iterable[th.Tensor] | Iterable[dict[str, Any]],
@@ -15,13 +17,14 @@ def fused_adam(
     **kwargs: Any,
 ) -> th.optim.Optimizer:
     """``optimizer_class(parameters, **kwargs)`` with ``fused=True`` on CPUs and CUDA, which have the fused kernel:
-    one pass over each parameter instead of a dozen (2.2x faster on the paper-size critics,
-    ``benchmarks/critic_kernels.py``; about a sixth of a COMBO dynamics step, ``benchmarks/RESULTS.md``). The
-    same update up to rounding, and the same state dict.
+    one pass over each parameter instead of a dozen (``benchmarks/critic_kernels.py`` times both). The same update
+    up to rounding, and the same state dict. ``SB3_DORA_KERNELS_OFF=fused_adam`` gives torch's default
+    (``foreach``) implementation.
 
     :param parameters: the parameters to optimise, or their groups (dicts, as torch's optimizers take them)
     :param device: where they are
     :param optimizer_class: ``torch.optim.Adam`` or ``torch.optim.AdamW``
     :param kwargs: the optimizer's other arguments (``lr``, ``weight_decay``, ...)
     """
-    return optimizer_class(parameters, fused=th.device(device).type in ("cpu", "cuda"), **kwargs)
+    fused = th.device(device).type in ("cpu", "cuda") and kernels.enabled("fused_adam")
+    return optimizer_class(parameters, fused=fused, **kwargs)

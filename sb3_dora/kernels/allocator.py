@@ -5,23 +5,20 @@ A training step on a CPU allocates its activations and gradients, megabytes each
 ``malloc`` gives the freed top of its heap back to the kernel once it exceeds the trim threshold (16 MB after 8 MB
 chunks: glibc sets it to twice the largest freed ``mmap`` chunk), and serves chunks above its ``mmap`` threshold (at
 most 32 MB) with ``mmap`` and ``munmap``. The next step then takes the same memory back one 4 KiB page at a time:
-each page is a page fault and is zeroed by the kernel, on the step's time. At the paper's sizes this came to
-8,500-11,900 faults per bfloat16 CQL update (1,200-4,900 in float32) in about half of the processes, and to none in
-the others (which processes, the measurements did not tell; at the ``cpu`` preset's sizes none faulted). With this
-setting no process faulted, and the median bfloat16 CQL update took 30.5 ms against 34.9 (processes taking turns;
-float32 gained less, the encoders' updates nothing beyond the noise: ``benchmarks/allocator.py``,
-``benchmarks/RESULTS.md``).
+each page is a page fault and is zeroed by the kernel, on the step's time. At the paper's sizes thousands of
+faults per CQL update were measured in some processes and none in others (``benchmarks/allocator.py`` counts
+them, process by process, with and without this setting; its gain is in :data:`sb3_dora.kernels.KERNELS`).
 
 :func:`retain_freed_memory` raises both thresholds to 1 GiB with ``mallopt``. These are the settings that
 ``MALLOC_MMAP_THRESHOLD_`` and ``MALLOC_TRIM_THRESHOLD_`` would give, but made inside the running process:
 environment variables set after the process has started reach no allocator. The process then keeps the
 memory of its largest step and reuses it. Its resident memory stays at that high-water mark instead of
-shrinking between steps: at the paper's sizes a peak of 0.62-0.71 GB against the default's 0.58-0.62 GB.
+shrinking between steps (``benchmarks/allocator.py`` gives both peaks).
 
 DORA and Prompt-DT call it when they start training on a CPU, once per process. It changes nothing, and
 :func:`retain_freed_memory` returns ``False``, in these cases:
 
-- ``SB3_DORA_RETAIN_FREED_MEMORY=0``;
+- ``SB3_DORA_RETAIN_FREED_MEMORY=0``, or ``SB3_DORA_KERNELS_OFF`` naming ``retain_freed_memory``;
 - the user's own allocator settings (any ``MALLOC_*`` variable, ``GLIBC_TUNABLES`` naming ``glibc.malloc``,
   or an ``LD_PRELOAD`` such as jemalloc or tcmalloc);
 - a C library without ``mallopt`` (macOS, Windows, musl).
@@ -33,6 +30,8 @@ import ctypes
 import os
 import sys
 from collections.abc import Callable
+
+from sb3_dora import kernels
 
 #: ``mallopt`` parameters (glibc's ``malloc.h``).
 M_TRIM_THRESHOLD = -1
@@ -64,8 +63,10 @@ def user_allocator_settings(environ: dict[str, str] | None = None) -> str | None
 
 
 def glibc_mallopt() -> Callable[[int, int], int] | None:
-    """:return: glibc's ``mallopt`` (``(param, value) -> 1 on success``), or None where the C library is not glibc
-    (macOS, Windows; musl has ``mallopt`` as a no-op and no ``gnu_get_libc_version``)."""
+    """
+    :return: glibc's ``mallopt`` (``(param, value) -> 1 on success``), or None where the C library is not glibc
+        (macOS, Windows; musl has ``mallopt`` as a no-op and no ``gnu_get_libc_version``)
+    """
     if not sys.platform.startswith("linux"):
         return None
     try:
@@ -91,7 +92,8 @@ def retain_freed_memory() -> bool:
     if _applied is not None:
         return _applied
     _applied = False
-    if os.environ.get(OPT_OUT, "1").strip() == "0" or user_allocator_settings() is not None:
+    off = os.environ.get(OPT_OUT, "1").strip() == "0" or not kernels.enabled("retain_freed_memory")
+    if off or user_allocator_settings() is not None:
         return _applied
     mallopt = glibc_mallopt()
     if mallopt is None:

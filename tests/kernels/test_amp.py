@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch as th
 
-from sb3_dora.amp import autocast_off, compute_dtype
+from sb3_dora.kernels.amp import autocast_off, compute_dtype
 
 
 def test_the_compute_dtype_is_autocasts_inside_it_and_the_tensors_outside() -> None:

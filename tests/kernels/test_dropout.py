@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 import torch as th
 
-from sb3_dora.bits import SIGNED_VIEWS
-from sb3_dora.promptdt import dropout
-from sb3_dora.promptdt.dropout import LEVELS, CpuDropout, keep_bits, keep_mask, mask_bits
+from sb3_dora.kernels import dropout
+from sb3_dora.kernels.bits import SIGNED_VIEWS
+from sb3_dora.kernels.dropout import LEVELS, CpuDropout, keep_bits, keep_mask, mask_bits
 
 
 def test_the_mask_is_four_fifteen_bit_levels_per_64_bit_draw_by_hand() -> None:

@@ -7,16 +7,17 @@ evaluation path). In training on a CPU, its two blocks run differently, with the
 
 - The feed-forward block, ``linear2(dropout(relu(linear1(x))))``, is one autograd function
   (:class:`_FeedForward`). Its ReLU and its dropout mask are integer passes over the bits of the ``(N, inner)``
-  activation (:mod:`sb3_dora.promptdt.dropout`). The dropout's ``1 / (1 - p)`` is the ``alpha`` of the matmuls
+  activation (:mod:`sb3_dora.kernels.dropout`). The dropout's ``1 / (1 - p)`` is the ``alpha`` of the matmuls
   that follow, so no pass over the activation scales it. In bfloat16, torch's ReLU, its backward, a mask's
   conversion and each multiplication each convert every element to float32 and back. Together they took most
   of the block's time.
 - The self-attention block computes its attention in the batch-first layout, with the mask and the
   ``1 / sqrt(d)`` scale inside one ``baddbmm``. The attention weights' dropout draws its mask with
-  :func:`~sb3_dora.promptdt.dropout.keep_bits`. On a CPU, torch's attention draws that mask with ``bernoulli_``
+  :func:`~sb3_dora.kernels.dropout.keep_bits`. On a CPU, torch's attention draws that mask with ``bernoulli_``
   (one draw per element) and transposes its inputs to the sequence-first layout and back.
 
-Elsewhere (GPUs, evaluation, inputs this path does not take: a key padding mask, ``is_causal``, a boolean mask)
+Elsewhere (GPUs, evaluation, ``SB3_DORA_KERNELS_OFF=cpu_transformer``, inputs this path does not take: a key
+padding mask, ``is_causal``, a boolean mask)
 the layer is torch's. The dropouts there are the layer's modules (``CpuDropout`` in Prompt-DT).
 """
 
@@ -28,9 +29,10 @@ import torch as th
 import torch.nn.functional as F
 from torch import nn
 
-from sb3_dora.amp import autocast_off, compute_dtype
-from sb3_dora.bits import SIGNED_VIEWS, relu_, relu_backward_
-from sb3_dora.promptdt.dropout import apply_keep_bits, dropout_scale, keep_bits
+from sb3_dora import kernels
+from sb3_dora.kernels.amp import autocast_off, compute_dtype
+from sb3_dora.kernels.bits import SIGNED_VIEWS, relu_, relu_backward_
+from sb3_dora.kernels.dropout import apply_keep_bits, dropout_scale, keep_bits
 
 
 class _FeedForward(th.autograd.Function):
@@ -89,7 +91,8 @@ class CpuTransformerEncoderLayer(nn.TransformerEncoderLayer):
             raise ValueError("CpuTransformerEncoderLayer needs activation='relu' and batch_first=True.")
 
     def _cpu_training(self, x: th.Tensor) -> bool:
-        return self.training and x.device.type == "cpu" and compute_dtype(x) in SIGNED_VIEWS
+        cpu_training = self.training and x.device.type == "cpu" and compute_dtype(x) in SIGNED_VIEWS
+        return cpu_training and kernels.enabled("cpu_transformer")
 
     def _ff_block(self, x: th.Tensor) -> th.Tensor:
         if not self._cpu_training(x):

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch as th
 
-from sb3_dora.bits import relu_, relu_backward_
+from sb3_dora.kernels.bits import relu_, relu_backward_
 
 
 def test_the_integer_relu_is_relu() -> None:
