@@ -321,18 +321,8 @@ def collect_task(
     task_info["parameter"] = nonstationary_envs.parameter_name(env_id)
     collection = _collection_meta("per-task", hyperparams, seed, run_seed, n_transitions)
     arrays = recorder.recorded()
-    meta = build_meta(
-        arrays, env_id, env_kwargs, task_info, recorder.observation_space, recorder.action_space, collection
-    )
-    folder = write_task_dataset(
-        out,
-        arrays,
-        meta,
-        storage=storage,
-        extra_files={MODEL_FILE: model.save},
-        namespace=namespace,
-        minari_names=minari_names,
-    )
+    layout = dict(storage=storage, namespace=namespace, minari_names=minari_names)
+    folder = _write_task(out, recorder, arrays, env_id, env_kwargs, task_info, collection, model, layout)
     for path in task_checkpoint_files(task):  # only once the dataset is in place
         (Path(out) / path).unlink(missing_ok=True)
     return folder
@@ -405,22 +395,33 @@ def collect_shared(
             task_info = {**train_tasks[k].to_dict(), "parameter": nonstationary_envs.parameter_name(env_id)}
             arrays = recorder.recorded(k)
             env_kwargs = {"split": "train", "task": k}  # the env whose dynamics made this task's transitions
-            meta = build_meta(
-                arrays, env_id, env_kwargs, task_info, recorder.observation_space, recorder.action_space, collection
-            )
-            folder = write_task_dataset(
-                out,
-                arrays,
-                meta,
-                storage=storage,
-                extra_files={MODEL_FILE: model.save},
-                namespace=namespace,
-                minari_names=minari_names,
-            )
+            layout = dict(storage=storage, namespace=namespace, minari_names=minari_names)
+            folder = _write_task(out, recorder, arrays, env_id, env_kwargs, task_info, collection, model, layout)
         folders.append(folder)
     for path in checkpoint_files(ckpt.relative_to(out)):  # only once every dataset is in place
         (Path(out) / path).unlink(missing_ok=True)
     return folders
+
+
+def _write_task(
+    out: str | os.PathLike,
+    recorder: gym.Wrapper,
+    arrays: dict[str, np.ndarray],
+    env_id: str,
+    env_kwargs: dict[str, Any],
+    task_info: dict[str, Any],
+    collection: dict[str, Any],
+    model: SAC,
+    layout: dict[str, Any],
+) -> Path:
+    """Write one task's recorded transitions as its dataset, with the behaviour policy's final model.
+
+    :param layout: :func:`write_task_dataset`'s ``storage``, ``namespace`` and ``minari_names``
+    :return: the task's folder
+    """
+    spaces = recorder.observation_space, recorder.action_space
+    meta = build_meta(arrays, env_id, env_kwargs, task_info, *spaces, collection)
+    return write_task_dataset(out, arrays, meta, extra_files={MODEL_FILE: model.save}, **layout)
 
 
 def _train_sac(

@@ -28,10 +28,10 @@ from typing import TYPE_CHECKING, Any
 
 import pandas as pd
 
-from sb3_dora.backends import DEFAULT_THREADS, make_backend
+from sb3_dora.backends import DEFAULT_THREADS
 from sb3_dora.config import path_inside
 from sb3_dora.pipeline.report import curves_section
-from sb3_dora.pipeline.run_folder import prepare_run, write_csv, write_text_atomic
+from sb3_dora.pipeline.run_folder import write_csv, write_text_atomic
 from sb3_dora.pipeline.settings import (
     EXPERIMENT_KEYS,
     FIGURE_KINDS,
@@ -39,7 +39,6 @@ from sb3_dora.pipeline.settings import (
     VARIANT_KEYS,
     _read,
     check_method_arguments,
-    check_report_requirements,
     load_experiments,
     load_methods,
     load_variants,
@@ -48,7 +47,7 @@ from sb3_dora.pipeline.settings import (
     method_settings,
     resolve_settings,
 )
-from sb3_dora.pipeline.stages import STAGES, execute, tracking_of
+from sb3_dora.pipeline.stages import run_everything
 
 if TYPE_CHECKING:
     from sb3_dora.tracking import Tracking
@@ -389,20 +388,10 @@ def run_experiment(
     :return: the path of ``out/NAME.md``
     """
     settings, trained_as, spec = resolve_experiment(name, env_id, preset, seeds, config, experiments, precision, device)
-    check_report_requirements(settings)
-    track = tracking_of(out, track)  # fails here when wandb is missing
-    runner = make_backend(backend, n_jobs, threads, ray_address)  # fails here when Ray is missing
-    out = prepare_run(out, settings)
-    execute(
-        out,
-        settings,
-        STAGES,
-        backend=runner,
-        n_jobs=n_jobs,
-        progress_bar=progress_bar,
-        checkpoint=checkpoint,
-        track=track,
-    )
+    runner = dict(backend=backend, threads=threads, ray_address=ray_address)
+    options = dict(n_jobs=n_jobs, progress_bar=progress_bar, checkpoint=checkpoint, track=track)
+    run_everything(out, settings, **options, **runner)
+    out = Path(out)
     return experiment_report(out, name, settings, trained_as, spec)
 
 

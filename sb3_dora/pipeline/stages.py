@@ -453,19 +453,36 @@ def run(
     settings = resolve_settings(
         env_id=env_id, preset=preset, seeds=seeds, config=config, methods=methods, precision=precision, device=device
     )
+    runner = dict(backend=backend, threads=threads, ray_address=ray_address)
+    return run_everything(
+        out, settings, n_jobs=n_jobs, progress_bar=progress_bar, checkpoint=checkpoint, track=track, **runner
+    )
+
+
+def run_everything(
+    out: str | os.PathLike,
+    settings: dict[str, Any],
+    *,
+    n_jobs: int = 1,
+    progress_bar: bool = True,
+    checkpoint: dict[str, Any] | None = None,
+    backend: str = "local",
+    threads: int = DEFAULT_THREADS,
+    ray_address: str | None = None,
+    track: Tracking | None = None,
+) -> Path:
+    """Every stage of a run with resolved settings (:func:`run`, and the studies' runs): the checks that need no
+    work first (the report's packages, wandb, Ray), then the folder made or checked, then :func:`execute`.
+
+    :param out: the run folder
+    :param settings: from :func:`~sb3_dora.pipeline.settings.resolve_settings`
+    :return: the report's path
+    """
     check_report_requirements(settings)
     track = tracking_of(out, track)  # fails here when wandb is missing
     runner = make_backend(backend, n_jobs, threads, ray_address)  # fails here when Ray is missing
     out = prepare_run(out, settings)
-    report = execute(
-        out,
-        settings,
-        STAGES,
-        backend=runner,
-        n_jobs=n_jobs,
-        progress_bar=progress_bar,
-        checkpoint=checkpoint,
-        track=track,
-    )
+    options = dict(n_jobs=n_jobs, progress_bar=progress_bar, checkpoint=checkpoint, track=track)
+    report = execute(out, settings, STAGES, backend=runner, **options)
     assert report is not None  # the report stage ran
     return report
