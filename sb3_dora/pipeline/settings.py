@@ -1,6 +1,10 @@
 """A run's settings, resolved once from the config: the env's entry, a preset's replacements, the method
 registry (with ``per_env`` and a preset's ``method_overrides``) and the command line's choices; every key is
-checked here, before any work. The studies' config (``experiments.yml``) is read here too."""
+checked here, before any work. The studies' config (``experiments.yml``) is read here too.
+
+Why one module of this length: every key a preset, a method or a study may hold is checked here, before any
+work, with a message that names the fix; split by section, the checks would be spread over the stages.
+"""
 
 from __future__ import annotations
 
