@@ -6,12 +6,14 @@ The configs ship inside the package (``sb3_dora.zoo_configs``, built from the re
 
 from __future__ import annotations
 
+import math
 import os
 import re
 from importlib import resources
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import yaml
 
 
@@ -121,3 +123,24 @@ def load_hyperparams(env_id: str, config: str | os.PathLike) -> dict[str, Any]:
     if not isinstance(content[key], dict):
         raise ValueError(f"{path}: the entry of {key!r} must be a mapping of hyperparameters, got {content[key]!r}.")
     return dict(content[key])
+
+
+def check_number(
+    label: str, name: str, value: Any, low: float, closed: bool, high: float = math.inf, integer: bool = False
+) -> None:
+    """Refuse a hyperparameter outside its range, before anything is built.
+
+    :param label: how the message names the argument and its value (``"DORA(batch_size=0)"``)
+    :param name: the argument's name
+    :param value: its value: a finite number (no bool), an integer when ``integer``
+    :param low: the lower bound, included when ``closed``
+    :param high: the upper bound (included)
+    :raises ValueError: naming the argument, its value and the range it must lie in
+    """
+    ok = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
+    ok = ok and math.isfinite(float(value)) and (float(value).is_integer() or not integer)
+    ok = ok and (value >= low if closed else value > low) and value <= high
+    if not ok:
+        kind = "an integer" if integer else "a number"
+        bounds = f"{'>=' if closed else '>'} {low:g}" + ("" if high == math.inf else f" and <= {high:g}")
+        raise ValueError(f"{label}: {name} must be {kind} {bounds}.")

@@ -35,6 +35,7 @@ from stable_baselines3.common.utils import configure_logger
 from tqdm.auto import tqdm
 
 from sb3_dora.checkpoint import CHECKPOINT_EVERY_MINUTES, CHECKPOINT_EVERY_STEPS, Checkpointer, on_cpu
+from sb3_dora.config import check_number
 from sb3_dora.data.dataset import MultiTaskDataset
 from sb3_dora.dora.policies import DoraPolicy, DoraState
 from sb3_dora.encoders.base import resolve_encoder_class
@@ -707,13 +708,7 @@ def _check_hyperparameters(**values: Any) -> None:
     """
     for name, value in values.items():
         low, closed, high, integer = _HYPERPARAMETER_RANGES[name]
-        kind = "an integer" if integer else "a number"
-        ok = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
-        ok = ok and math.isfinite(float(value)) and (float(value).is_integer() or not integer)
-        ok = ok and (value >= low if closed else value > low) and value <= high
-        if not ok:
-            bounds = f"{'>=' if closed else '>'} {low:g}" + ("" if high == math.inf else f" and <= {high:g}")
-            raise ValueError(f"DORA({name}={value!r}): {name} must be {kind} {bounds}.")
+        check_number(f"DORA({name}={value!r})", name, value, low, closed, high, integer)
 
 
 #: DORA's arguments that are its encoder's hyperparameters -> the :class:`DoraEncoder` argument each one sets.

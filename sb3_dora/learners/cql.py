@@ -28,6 +28,7 @@ from typing import Any, ClassVar
 import numpy as np
 import torch as th
 
+from sb3_dora.config import check_number
 from sb3_dora.learners.base import Batch, LearnerHost, OfflineLearner, actor_and_entropy_step, critic_step
 
 #: The hyperparameters of the CQL(H) conservative term, which CQL and COMBO take in their ``learner_kwargs``
@@ -50,14 +51,7 @@ def check_cql_arguments(
     """
 
     def number(name: str, value: Any, low: float, closed: bool, integer: bool) -> None:
-        ok = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
-        ok = ok and math.isfinite(float(value)) and (float(value).is_integer() or not integer)
-        ok = ok and (value >= low if closed else value > low)
-        if not ok:
-            kind = "an integer" if integer else "a number"
-            raise ValueError(
-                f"learner_kwargs {name}={value!r}: {name} must be {kind} {'>=' if closed else '>'} {low:g}."
-            )
+        check_number(f"learner_kwargs {name}={value!r}", name, value, low, closed, integer=integer)
 
     number("cql_weight", cql_weight, 0, True, False)
     number("cql_temperature", cql_temperature, 0, False, False)
