@@ -75,23 +75,23 @@ def run_section(run: Path, log: Path | None) -> list[str]:
     """:return: the markdown lines of one run folder."""
     settings = pipeline.read_settings(run)
     data, design = _data_table(run)
-    methods = list(settings["methods"])
-    precision = settings["dora"].get("precision", "float32")
+    methods = list(settings.methods)
+    precision = settings.dora.get("precision", "float32")
     command = (
-        f"sb3-dora run --preset {settings['preset']} --env {settings['env_id']} --methods {','.join(methods)} "
+        f"sb3-dora run --preset {settings.preset} --env {settings.env_id} --methods {','.join(methods)} "
         f"--precision {precision} --out {run.name}"
     )
-    unfinished = [m for m in methods if not all(pipeline.eval_paths(run, m, s)[0].is_file() for s in settings["seeds"])]
+    unfinished = [m for m in methods if not all(pipeline.eval_paths(run, m, s)[0].is_file() for s in settings.seeds)]
     lines = [
-        f"## {settings['env_id']}, {design} behaviour data (`{run.name}`, preset `{settings['preset']}`)",
+        f"## {settings.env_id}, {design} behaviour data (`{run.name}`, preset `{settings.preset}`)",
         "",
         f"Made by `{command}` (`sb3-dora experiment context-value` runs the same for cql, oracle and dora). Seeds "
-        f"{', '.join(map(str, settings['seeds']))}; {settings['n_timesteps']} gradient steps; wall time of the "
+        f"{', '.join(map(str, settings.seeds))}; {settings.n_timesteps} gradient steps; wall time of the "
         f"whole run (collection included): {_wall_time(run, log)}."
         + (f" Stopped before {', '.join(unfinished)} finished: not shown." if unfinished else ""),
         "",
     ]
-    curves = pipeline.read_curves(run, settings["seeds"], [m for m in methods if m not in unfinished])
+    curves = pipeline.read_curves(run, settings.seeds, [m for m in methods if m not in unfinished])
     if curves is not None:
         intervals = curve_intervals(curves)
         seeds = intervals.groupby("method")["n_seeds"].min()

@@ -227,8 +227,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
         checkpoint=_checkpoint(args),
         track=track,
     )
-    for method in settings["methods"]:
-        for seed in settings["seeds"]:
+    for method in settings.methods:
+        for seed in settings.seeds:
             if "train" in stages:
                 print(f"model: {pipeline.model_path(out, method, seed).resolve()}")
             if "evaluate" in stages:

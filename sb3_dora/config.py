@@ -9,6 +9,7 @@ from __future__ import annotations
 import math
 import os
 import re
+from collections.abc import Callable, Mapping
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -144,3 +145,19 @@ def check_number(
         kind = "an integer" if integer else "a number"
         bounds = f"{'>=' if closed else '>'} {low:g}" + ("" if high == math.inf else f" and <= {high:g}")
         raise ValueError(f"{label}: {name} must be {kind} {bounds}.")
+
+
+def move_arguments(moved: Mapping[str, Any], into: dict[str, Any], clash: Callable[[str, Any, Any], str]) -> None:
+    """Put arguments of an earlier form in their place of today (the upgrades of old configs, run folders and
+    saved models), refusing one that today's place holds with another value: which of the two was meant cannot
+    be told.
+
+    :param moved: today's name -> the value the earlier form gave
+    :param into: today's place, changed in place
+    :param clash: the refusal's message for (name, the earlier form's value, today's value)
+    :raises ValueError: with that message, at the first clash
+    """
+    for key, value in moved.items():
+        if key in into and into[key] != value:
+            raise ValueError(clash(key, value, into[key]))
+        into[key] = value

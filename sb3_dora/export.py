@@ -22,13 +22,16 @@ import os
 import re
 import shutil
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import pandas as pd
 import yaml
 
 from sb3_dora.atomic import written_atomically
 from sb3_dora.config import path_inside
+
+if TYPE_CHECKING:
+    from sb3_dora.pipeline.run_settings import RunSettings
 
 #: rl-zoo3's folder of an algorithm's runs: every exported model sits in the ``dora`` one (Prompt-DT included:
 #: ``python -m sb3_dora.zoo`` registers DORA under that name; :func:`load_exported` picks the class itself).
@@ -51,25 +54,26 @@ def export_model(run: str | os.PathLike, method: str, seed: int, out: str | os.P
     :raises ValueError: if the run has no such method or trained model
     """
     from sb3_dora import pipeline
+    from sb3_dora.pipeline.run_settings import thaw
 
     run = Path(run)
     settings = pipeline.read_settings(run)
     model = pipeline.model_path(run, method, seed)
-    if method not in settings["methods"] or not model.is_file():
+    if method not in settings.methods or not model.is_file():
         raise ValueError(
             f"{run} has no trained model of method {method!r} and seed {seed} (it runs "
-            f"{', '.join(settings['methods'])}, seeds {settings['seeds']}): train it with "
+            f"{', '.join(settings.methods)}, seeds {settings.seeds}): train it with "
             f"`sb3-dora train --out {run} --methods {method} --seeds {seed}`."
         )
-    env_id = settings["env_id"]
+    env_id = settings.env_id
     folder = exported_folder(out, env_id)
     config = {
         "algorithm": pipeline.method_algorithm(settings, method).__name__,
         "method": method,
         "seed": seed,
-        "n_timesteps": settings["n_timesteps"],
-        "collect": settings["collect"],
-        "preset": settings["preset"],
+        "n_timesteps": settings.n_timesteps,
+        "collect": thaw(settings.collect),
+        "preset": settings.preset,
         **pipeline.method_settings(settings, method),
     }
     episodes = _episodes(run, method, seed)
@@ -97,7 +101,7 @@ def _episodes(run: Path, method: str, seed: int) -> pd.DataFrame | None:
     return frame if len(frame) else None
 
 
-def model_card(settings: dict[str, Any], method: str, seed: int, episodes: pd.DataFrame | None) -> str:
+def model_card(settings: RunSettings, method: str, seed: int, episodes: pd.DataFrame | None) -> str:
     """The README.md of an exported model: Hugging Face's metadata header and what the model is and did.
 
     :param settings: the run's settings
@@ -106,7 +110,7 @@ def model_card(settings: dict[str, Any], method: str, seed: int, episodes: pd.Da
     :param episodes: its evaluation episodes (``results.csv`` rows), or None
     :return: the markdown
     """
-    env_id = settings["env_id"]
+    env_id = settings.env_id
     rows = [] if episodes is None else sorted(episodes.groupby("protocol", sort=False))
     metrics = [
         {"type": f"normalized_return_{protocol}", "value": f"{frame['normalized_return'].mean():.1f}"}
@@ -128,7 +132,7 @@ def model_card(settings: dict[str, Any], method: str, seed: int, episodes: pd.Da
             }
         ],
     }
-    collect = settings["collect"]
+    collect = settings.collect
     transitions = collect.get("transitions", "the config's")
     lines = [
         "---",
@@ -138,9 +142,9 @@ def model_card(settings: dict[str, Any], method: str, seed: int, episodes: pd.Da
         f"# {method} on {env_id} (sb3-dora)",
         "",
         f"An offline meta-RL policy of [sb3-dora](https://pypi.org/project/sb3-dora/): method `{method}`, seed "
-        f"{seed}, trained for {settings['n_timesteps']} gradient steps on the {collect.get('design', 'per-task')} "
+        f"{seed}, trained for {settings.n_timesteps} gradient steps on the {collect.get('design', 'per-task')} "
         f"behaviour data of {env_id}'s training tasks ({transitions} SAC "
-        f"transitions per task, preset `{settings['preset']}`). Its settings are in `{env_id}/config.yml`.",
+        f"transitions per task, preset `{settings.preset}`). Its settings are in `{env_id}/config.yml`.",
         "",
         "## Use",
         "",

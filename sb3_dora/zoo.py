@@ -97,12 +97,13 @@ def prepare_train_arguments(argv: Sequence[str], workdir: str) -> list[str]:
         return argv  # rl-zoo3 reports what is missing, or trains another algorithm as usual
     entry: dict[str, Any] = load_hyperparams(env_id, config)
     if known.preset is not None:
-        from sb3_dora.pipeline import load_presets
+        from sb3_dora.pipeline import load_presets, merge
 
         presets = load_presets(config)
         if known.preset not in presets:
             raise SystemExit(f"Unknown preset {known.preset!r}: {config} defines {', '.join(presets)}.")
-        entry.update(presets[known.preset].get("dora") or {})
+        # Merged key by key as `sb3-dora run` merges it: a preset's policy_kwargs keeps the env's other entries.
+        entry = merge(entry, presets[known.preset].get("dora") or {})
         merged = Path(workdir) / f"dora_{known.preset}.yml"
         merged.write_text(yaml.safe_dump({env_id: entry}, sort_keys=False))
         argv[argv.index(config)] = str(merged)

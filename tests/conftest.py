@@ -169,11 +169,20 @@ TINY_DORA = dict(
     encoder_batch_size=128,
     encoder_lr=3e-3,
     batch_size=64,
-    cql_n_actions=4,
+    learner_kwargs=dict(cql_n_actions=4),
     policy_kwargs=dict(net_arch=[32, 32]),
     seed=0,
     device="cpu",
 )
+
+
+def tiny_dora(learner: str, learner_kwargs: dict, **changes) -> dict:
+    """:data:`TINY_DORA` with another learner: of its CQL ``learner_kwargs`` those the learner also takes
+    (COMBO's CQL penalty samples 4 actions too; EDAC takes none), then ``learner_kwargs``, then ``changes``."""
+    from sb3_dora.learners import inherited_learner_kwargs
+
+    inherited = inherited_learner_kwargs(TINY_DORA, learner)
+    return {**TINY_DORA, "learner": learner, "learner_kwargs": {**inherited, **learner_kwargs}, **changes}
 
 
 @pytest.fixture(scope="session")

@@ -13,7 +13,7 @@ from types import SimpleNamespace
 import pandas as pd
 import pytest
 import torch as th
-from conftest import TINY_DORA
+from conftest import TINY_DORA, tiny_dora
 from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_dora import DORA, DoraEncoder
@@ -142,12 +142,11 @@ def test_combo_resumes_inside_its_dynamics_fit_exactly(
     # A fit at the paper's sizes runs for hours: it is checkpointed by the training's own rule (here every 5
     # gradient steps) and goes on from its last checkpoint, not from its start.
     combo = dict(rollout_batch_size=32, rollout_length=2, rollout_freq=5, dynamics_hidden=[16], dynamics_max_epochs=2)
-    kwargs = dict(learner="combo", learner_kwargs=combo)  # 3,200 training transitions: 13 batches an epoch
+    # 3,200 training transitions: 13 batches an epoch
+    kwargs = tiny_dora("combo", combo, encoder_steps=10, checkpoint_every_steps=5)
 
     def model() -> DORA:
-        return DORA(
-            dataset=random_collected, **{**TINY_DORA, "encoder_steps": 10, "checkpoint_every_steps": 5}, **kwargs
-        )
+        return DORA(dataset=random_collected, **kwargs)
 
     reference = model().learn(CQL_STEPS)
     path = tmp_path / "ckpt.zip"
@@ -168,7 +167,7 @@ def test_sigterm_inside_the_dynamics_fit_stops_it_at_the_next_step_with_a_checkp
     random_collected: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     combo = dict(rollout_batch_size=32, rollout_length=2, dynamics_hidden=[16], dynamics_max_epochs=2)
-    model = DORA(dataset=random_collected, learner="combo", learner_kwargs=combo, **{**TINY_DORA, "encoder_steps": 4})
+    model = DORA(dataset=random_collected, **tiny_dora("combo", combo, encoder_steps=4))
     original, calls = GaussianEnsemble.loss, []
 
     def signalled(self, inputs, targets):

@@ -290,6 +290,7 @@ def test_bad_parameter_and_multiplier() -> None:
     assert mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "torso") == 1
 
 
+@pytest.mark.smoke
 def test_readme_examples_run() -> None:
     readme = (Path(__file__).parents[1] / "nonstationary_envs" / "README.md").read_text()
     blocks = re.findall(r"```python\n(.*?)```", readme, flags=re.S)

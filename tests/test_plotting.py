@@ -65,6 +65,7 @@ def test_tracking_points_follow_the_longest_episode() -> None:
     np.testing.assert_allclose(points["parameter"], expected)
 
 
+@pytest.mark.smoke
 def test_figures_are_written_as_png(tmp_path: Path) -> None:
     trace = _trace()
     debias = pd.DataFrame(
@@ -81,6 +82,7 @@ def test_figures_are_written_as_png(tmp_path: Path) -> None:
     assert sorted(p.name for p in tmp_path.rglob("*")) == ["fig3.png", "fig4.png", "fig5.png", "figures"]
 
 
+@pytest.mark.smoke
 def test_study_figures_are_written_as_png(tmp_path: Path) -> None:
     table = pd.DataFrame(
         {

@@ -9,7 +9,7 @@ import pytest
 pytest.importorskip("rl_zoo3", reason='the rl-zoo3 integration is an extra: pip install "sb3-dora[zoo]"')
 
 from sb3_dora import DORA
-from sb3_dora.zoo import main
+from sb3_dora.zoo import main, prepare_train_arguments
 
 ENV = "DoraPendulumGravity-v0"
 
@@ -30,6 +30,20 @@ def test_zoo_train_then_enjoy(random_collected: Path, tmp_path: Path, capsys: py
     capsys.readouterr()
     main(["enjoy", "--env", ENV, "-f", str(logs), "--no-render", "-n", "60", "--device", "cpu"])
     assert "Mean reward" in capsys.readouterr().out
+
+
+def test_a_preset_is_merged_key_by_key_as_the_pipeline_merges_it(random_collected: Path, tmp_path: Path) -> None:
+    import yaml
+
+    config = tmp_path / "dora.yml"
+    env_entry = {"dataset": str(random_collected), "n_timesteps": 10, "beta": 0.5}
+    env_entry["policy_kwargs"] = {"net_arch": [32], "context_encoder_kwargs": {"hidden": 8}}
+    preset = {"dora": {"policy_kwargs": {"net_arch": [16, 16]}, "learner_kwargs": {"cql_n_actions": 2}}}
+    config.write_text(yaml.safe_dump({ENV: env_entry, "presets": {"small": preset}}))
+    argv = prepare_train_arguments(["--env", ENV, "--conf-file", str(config), "--preset", "small"], str(tmp_path))
+    merged = yaml.safe_load(Path(argv[argv.index("--conf-file") + 1]).read_text())[ENV]
+    assert merged["policy_kwargs"] == {"net_arch": [16, 16], "context_encoder_kwargs": {"hidden": 8}}
+    assert merged["learner_kwargs"] == {"cql_n_actions": 2} and merged["beta"] == 0.5
 
 
 def test_zoo_train_without_dataset_says_how_to_collect(tmp_path: Path) -> None:

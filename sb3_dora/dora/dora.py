@@ -35,7 +35,7 @@ from stable_baselines3.common.utils import configure_logger
 from tqdm.auto import tqdm
 
 from sb3_dora.checkpoint import CHECKPOINT_EVERY_MINUTES, CHECKPOINT_EVERY_STEPS, Checkpointer, on_cpu
-from sb3_dora.config import check_number
+from sb3_dora.config import check_number, move_arguments
 from sb3_dora.data.dataset import MultiTaskDataset
 from sb3_dora.dora.policies import DoraPolicy, DoraState
 from sb3_dora.encoders.base import resolve_encoder_class
@@ -747,15 +747,15 @@ def upgrade_encoder_arguments(kwargs: Mapping[str, Any], *, warn: bool = True, s
     found = [own for own, name in ENCODER_ARGUMENTS.items() if name in encoder_kwargs]
     if not found or not _is_dora_encoder(policy_kwargs.get("context_encoder_class", DoraEncoder)):
         return upgraded
-    for own in found:
-        name = ENCODER_ARGUMENTS[own]
-        value = encoder_kwargs.pop(name)
-        if own in upgraded and upgraded[own] != value:
-            raise ValueError(
-                f"DORA got {own}={upgraded[own]!r} and context_encoder_kwargs {name}={value!r}: the encoder's "
-                f"hyperparameters are DORA's own arguments; remove {name} from context_encoder_kwargs."
-            )
-        upgraded[own] = value
+    move_arguments(
+        {own: encoder_kwargs.pop(ENCODER_ARGUMENTS[own]) for own in found},
+        upgraded,
+        lambda own, value, today: (
+            f"DORA got {own}={today!r} and context_encoder_kwargs {ENCODER_ARGUMENTS[own]}="
+            f"{value!r}: the encoder's hyperparameters are DORA's own arguments; remove {ENCODER_ARGUMENTS[own]} from "
+            "context_encoder_kwargs."
+        ),
+    )
     if encoder_kwargs:
         policy_kwargs["context_encoder_kwargs"] = encoder_kwargs
     else:

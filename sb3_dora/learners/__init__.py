@@ -17,6 +17,7 @@ import warnings
 from collections.abc import Mapping
 from typing import Any
 
+from sb3_dora.config import move_arguments
 from sb3_dora.learners.base import (
     Batch,
     LearnerActor,
@@ -88,13 +89,14 @@ def upgrade_learner_arguments(
     takes = set(learner_parameters(name))
     learner_kwargs = dict(upgraded.get("learner_kwargs") or {})
     kept = {key: value for key, value in moved.items() if key in takes}
-    for key, value in kept.items():
-        if key in learner_kwargs and learner_kwargs[key] != value:
-            raise ValueError(
-                f"DORA got {key}={value!r} and learner_kwargs {key}={learner_kwargs[key]!r}: {key} is a "
-                f"hyperparameter of learner {name!r} now, set in learner_kwargs only; remove the top-level {key}."
-            )
-        learner_kwargs[key] = value
+    move_arguments(
+        kept,
+        learner_kwargs,
+        lambda key, value, today: (
+            f"DORA got {key}={value!r} and learner_kwargs {key}={today!r}: {key} is a "
+            f"hyperparameter of learner {name!r} now, set in learner_kwargs only; remove the top-level {key}."
+        ),
+    )
     if kept:
         upgraded["learner_kwargs"] = learner_kwargs
     if warn:

@@ -30,7 +30,8 @@ The paper's studies (:mod:`sb3_dora.pipeline.experiments`) are runs whose method
 a method's ``data:`` entry makes it train on part of the run's data
 (:func:`~sb3_dora.pipeline.stages.training_data`).
 
-One concern a module: :mod:`~sb3_dora.pipeline.settings` (resolving and checking the settings),
+One concern a module: :mod:`~sb3_dora.pipeline.settings` (resolving and checking the settings into a frozen
+:class:`~sb3_dora.pipeline.run_settings.RunSettings`),
 :mod:`~sb3_dora.pipeline.run_folder` (the layout and the identity of a run folder),
 :mod:`~sb3_dora.pipeline.stages` (the cached stages, their jobs, and :func:`~sb3_dora.pipeline.stages.execute`),
 :mod:`~sb3_dora.pipeline.report` (results, figures and ``report.md``) and :mod:`~sb3_dora.pipeline.experiments`
@@ -52,6 +53,7 @@ from sb3_dora.pipeline.run_folder import (
     write_csv,
     write_text_atomic,
 )
+from sb3_dora.pipeline.run_settings import FrozenMapping, RunSettings, thaw
 from sb3_dora.pipeline.settings import (
     DATA_KEYS,
     DEFAULT_CHECKPOINT,
@@ -91,6 +93,8 @@ __all__ = [
     "RUN_FILE",
     "RUN_STAGES",
     "STAGES",
+    "FrozenMapping",
+    "RunSettings",
     "check_device",
     "check_device_here",
     "check_method_arguments",
@@ -124,6 +128,7 @@ __all__ = [
     "saved_settings",
     "seed_diagnostics",
     "stage_jobs",
+    "thaw",
     "tracking_of",
     "train_stage",
     "training_data",

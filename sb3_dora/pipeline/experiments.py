@@ -50,6 +50,7 @@ from sb3_dora.pipeline.settings import (
 from sb3_dora.pipeline.stages import run_everything
 
 if TYPE_CHECKING:
+    from sb3_dora.pipeline.run_settings import RunSettings
     from sb3_dora.tracking import Tracking
 
 
@@ -84,10 +85,10 @@ def _data_spec(name: str, data: dict[str, Any], collected: list[int], train_task
     return spec
 
 
-def _identity(settings: dict[str, Any], method: str, entries: dict[str, Any]) -> str:
+def _identity(settings: RunSettings, method: str, entries: dict[str, Any]) -> str:
     """What a method's training and evaluation depend on, given its entries: two methods with the same identity
     give the same files."""
-    run = {**settings, "methods": {method: entries}}
+    run = settings.replace(methods={method: entries})
     return json.dumps(
         [entries.get("algorithm", "dora"), method_settings(run, method), method_data(run, method)],
         sort_keys=True,
@@ -103,7 +104,7 @@ def resolve_experiment(
     experiments: str | os.PathLike | None = None,
     precision: str | None = None,
     device: str | None = None,
-) -> tuple[dict[str, Any], dict[str, str], dict[str, Any]]:
+) -> tuple[RunSettings, dict[str, str], dict[str, Any]]:
     """The pipeline settings of one experiment: the preset's run, with the experiment's variants as its methods.
 
     :param name: an experiment of the experiments file
@@ -165,18 +166,19 @@ def resolve_experiment(
     settings = resolve_settings(
         env_id=env_id, preset=preset, seeds=seeds, config=config, methods=methods, precision=precision, device=device
     )
-    evaluate = settings["evaluate"]
+    evaluate = dict(settings.evaluate)
     evaluate["protocols"] = [*evaluate["protocols"], *(p for p in protocols if p not in evaluate["protocols"])]
-    collect_tasks = settings["collect"].get("tasks")
+    settings = settings.replace(evaluate=evaluate)
+    collect_tasks = settings.collect.get("tasks")
     collected = sorted(int(k) for k in (range(N_TASKS) if collect_tasks is None else collect_tasks))
     needed = int((spec.get("requires") or {}).get("train_tasks", 0))
     if len(collected) < needed:
         raise ValueError(
-            f"Experiment {name!r} needs {needed} training tasks; preset {settings['preset']!r} collects "
+            f"Experiment {name!r} needs {needed} training tasks; preset {settings.preset!r} collects "
             f"{len(collected)} (tasks {collected}): use a preset that collects them all, such as cpu."
         )
 
-    bases = settings["methods"]
+    bases = settings.methods
     entries_of = dict(bases)
     seen: dict[str, str] = {}  # identity -> the first method or variant that has it (a method before variants)
     for method, entries in bases.items():
@@ -191,7 +193,7 @@ def resolve_experiment(
         trained_as[variant] = seen.setdefault(_identity(settings, variant, entries), variant)
         entries_of.setdefault(variant, entries)
         trained[trained_as[variant]] = entries_of[trained_as[variant]]
-    settings["methods"] = trained
+    settings = settings.replace(methods=trained)
     for variant in trained:
         check_method_arguments(settings, variant, f"Experiment {name!r}, variant {variant!r}")
     return settings, trained_as, spec
@@ -280,7 +282,7 @@ def experiment_markdown(
     name: str,
     spec: dict[str, Any],
     table: pd.DataFrame,
-    settings: dict[str, Any],
+    settings: RunSettings,
     diagnostics: dict[str, Any],
     figure_lines: list[str],
 ) -> str:
@@ -288,11 +290,11 @@ def experiment_markdown(
 
     :return: the markdown text
     """
-    seeds = ", ".join(map(str, settings["seeds"]))
+    seeds = ", ".join(map(str, settings.seeds))
     lines = [
         f"# {name}: {spec.get('title', '')}",
         "",
-        f"{settings['env_id']}, preset `{settings['preset']}`, seeds {seeds}. Paper: {spec.get('source', '-')}.",
+        f"{settings.env_id}, preset `{settings.preset}`, seeds {seeds}. Paper: {spec.get('source', '-')}.",
         "",
         "Normalised return: mean +- std over seeds of each seed's mean over the protocol's 10 test tasks, and the "
         "interquartile mean with its 95% stratified-bootstrap interval (rliable) over seeds x tasks. The paper's "
@@ -331,19 +333,19 @@ def experiment_markdown(
     return "\n".join(lines)
 
 
-def experiment_report(out: Path, name: str, settings: dict[str, Any], trained_as: dict[str, str], spec: dict) -> Path:
+def experiment_report(out: Path, name: str, settings: RunSettings, trained_as: dict[str, str], spec: dict) -> Path:
     """Write ``out/NAME.md``, ``out/NAME.csv`` and the figure from the run's evaluations.
 
     :return: the markdown's path
     """
     results = pd.read_csv(out / "results.csv")
-    table = experiment_table(results, spec, trained_as, settings["env_id"])
+    table = experiment_table(results, spec, trained_as, settings.env_id)
     write_csv(table.assign(experiment=name), path_inside(out, f"{name}.csv"))
     diagnostics_file = out / "diagnostics.json"
     diagnostics = json.loads(diagnostics_file.read_text()) if diagnostics_file.is_file() else {}
-    figure_lines = _figure(out, name, spec, table, settings["env_id"])
+    figure_lines = _figure(out, name, spec, table, settings.env_id)
     methods = list(dict.fromkeys(trained_as.values()))
-    figure_lines += curves_section(out, settings, settings["seeds"], methods, name=f"{name}_curves")
+    figure_lines += curves_section(out, settings, settings.seeds, methods, name=f"{name}_curves")
     markdown = experiment_markdown(name, spec, table, settings, diagnostics, figure_lines)
     return write_text_atomic(path_inside(out, f"{name}.md"), markdown)
 

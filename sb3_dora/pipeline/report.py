@@ -19,7 +19,7 @@ from sb3_dora.pipeline.run_folder import curve_path, eval_paths, model_path, wri
 from sb3_dora.pipeline.settings import method_algorithm
 
 if TYPE_CHECKING:
-    pass
+    from sb3_dora.pipeline.run_settings import RunSettings
 
 
 def _behaviour_policies(data: Path) -> dict[str, Any] | None:
@@ -112,7 +112,7 @@ def _tracking_figure(traces: dict[str, pd.DataFrame], figures: Path, env_id: str
 
 
 def report_stage(
-    out: Path, settings: dict[str, Any], seeds: Sequence[int] | None = None, methods: Sequence[str] | None = None
+    out: Path, settings: RunSettings, seeds: Sequence[int] | None = None, methods: Sequence[str] | None = None
 ) -> Path:
     """Stage 4: results CSV, figures, diagnostics and the markdown report, rebuilt from the evaluations.
 
@@ -125,8 +125,8 @@ def report_stage(
     from sb3_dora.diagnostics import behaviour_latents
     from sb3_dora.evaluation import interquartile_means, results_table
 
-    seeds = list(settings["seeds"] if seeds is None else seeds)
-    methods = list(settings["methods"] if methods is None else methods)
+    seeds = list(settings.seeds if seeds is None else seeds)
+    methods = list(settings.methods if methods is None else methods)
     frames, traces = [], {}
     for method in methods:
         for seed in seeds:
@@ -143,7 +143,7 @@ def report_stage(
     iqm = interquartile_means(results)
     table = results_table(results, iqm)
 
-    env_id, figures = settings["env_id"], out / "figures"
+    env_id, figures = settings.env_id, out / "figures"
     policies = _behaviour_policies(out / "data")
     diagnostics: dict[str, dict[str, Any]] = {}
     for method in methods:
@@ -226,7 +226,7 @@ def read_curves(out: Path, seeds: Sequence[int], methods: Sequence[str]) -> pd.D
 
 
 def curves_section(
-    out: Path, settings: dict[str, Any], seeds: Sequence[int], methods: Sequence[str], name: str = "learning_curves"
+    out: Path, settings: RunSettings, seeds: Sequence[int], methods: Sequence[str], name: str = "learning_curves"
 ) -> list[str]:
     """The report's learning-curve section: the figure (``figures/NAME.png``), the intervals behind it
     (``figures/NAME.csv``) and the crossing points against ``cql`` (no lines when the run has no curves).
@@ -242,9 +242,9 @@ def curves_section(
     intervals = curve_intervals(curves)
     figures = out / "figures"
     write_csv(intervals, path_inside(figures, f"{name}.csv"))
-    title = f"{settings['env_id']} ({settings['collect'].get('design', BEHAVIOUR_DESIGNS[0])} behaviour data)"
+    title = f"{settings.env_id} ({settings.collect.get('design', BEHAVIOUR_DESIGNS[0])} behaviour data)"
     plotting.plot_learning_curves(intervals, path_inside(figures, f"{name}.png"), title)
-    spec = settings.get("curve") or {}
+    spec = settings.curve or {}
     lines = [
         "## Learning curves",
         "",
@@ -318,7 +318,7 @@ def _diagnostic_cell(value: Any) -> str:
 
 
 def _report_markdown(
-    settings: dict[str, Any],
+    settings: RunSettings,
     seeds: list[int],
     methods: list[str],
     results: pd.DataFrame,
@@ -329,8 +329,7 @@ def _report_markdown(
 ) -> str:
     r_min, r_max = float(results["r_min"].iloc[0]), float(results["r_max"].iloc[0])
     lines = [
-        f"# {settings['env_id']}: {', '.join(methods)} (preset `{settings['preset']}`, seeds "
-        f"{', '.join(map(str, seeds))})",
+        f"# {settings.env_id}: {', '.join(methods)} (preset `{settings.preset}`, seeds {', '.join(map(str, seeds))})",
         "",
         "## Normalised return",
         "",
@@ -344,7 +343,7 @@ def _report_markdown(
         f"Normalised return: 100 (R - R_min) / (R_max - R_min), R_min = {r_min:.1f} and R_max = {r_max:.1f} "
         "being the lowest and highest finished-episode returns of the offline datasets.",
         "",
-        *_learner_table(results, settings["env_id"]),
+        *_learner_table(results, settings.env_id),
         "## Encoder diagnostics",
         "",
         "- probe R2: held-out R2 of a linear probe predicting the true log-parameter u from z on the windows the "
@@ -380,5 +379,5 @@ def _report_markdown(
             lines += [f"![{caption}](figures/{name})", ""]
     if not has_policies:
         lines += ["Fig. 5 and the policy-bias ratio need the SAC models of two tasks in the data (none here).", ""]
-    lines += ["## Settings", "", "```yaml", yaml.safe_dump(settings, sort_keys=False).rstrip(), "```", ""]
+    lines += ["## Settings", "", "```yaml", yaml.safe_dump(settings.to_dict(), sort_keys=False).rstrip(), "```", ""]
     return "\n".join(lines)

@@ -7,16 +7,13 @@ import json
 import os
 from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import pandas as pd
 
 from sb3_dora.atomic import written_atomically
 from sb3_dora.config import path_inside
-
-if TYPE_CHECKING:
-    pass
-
+from sb3_dora.pipeline.run_settings import RunSettings
 
 RUN_FILE = "run.json"
 
@@ -33,7 +30,7 @@ def write_csv(frame: pd.DataFrame, path: Path) -> Path:
     return path
 
 
-def prepare_run(out: str | os.PathLike, settings: dict[str, Any]) -> Path:
+def prepare_run(out: str | os.PathLike, settings: RunSettings) -> Path:
     """Create a run folder, or check that an existing one was made with the same settings (seeds may differ,
     methods may be added; a method already in the run must keep its entries).
 
@@ -46,7 +43,7 @@ def prepare_run(out: str | os.PathLike, settings: dict[str, Any]) -> Path:
     """
     out = Path(out)
     run_file = out / RUN_FILE
-    mine = upgraded_settings(json.loads(json.dumps(settings)))
+    mine = upgraded_settings(settings.to_dict())
     methods = dict(mine["methods"])
     if run_file.is_file():
         previous = upgraded_settings(_read_run_file(run_file))
@@ -88,12 +85,15 @@ def upgraded_settings(settings: dict[str, Any]) -> dict[str, Any]:
     return upgraded
 
 
-def read_settings(out: str | os.PathLike) -> dict[str, Any]:
-    """:return: the settings of an existing run folder. :raises ValueError: if it is not one."""
+def read_settings(out: str | os.PathLike) -> RunSettings:
+    """:return: the settings of an existing run folder (of today's form, :func:`upgraded_settings`).
+
+    :raises ValueError: if it is not one, or its ``run.json`` is damaged
+    """
     run_file = Path(out) / RUN_FILE
     if not run_file.is_file():
         raise ValueError(f"{out} is not a run folder (no {RUN_FILE}): start one with `sb3-dora run --out {out}`.")
-    return _read_run_file(run_file)
+    return RunSettings.from_dict(upgraded_settings(_read_run_file(run_file)), where=f"{run_file}'s settings")
 
 
 def _read_run_file(run_file: Path) -> dict[str, Any]:
@@ -155,7 +155,7 @@ def saved_settings(
     methods: Sequence[str] | None = None,
     precision: str | None = None,
     device: str | None = None,
-) -> dict[str, Any]:
+) -> RunSettings:
     """The settings of an existing run folder for a command that goes on with it: the command's seeds and a part
     of the folder's methods may be chosen; its precision and device may not change.
 
@@ -170,22 +170,22 @@ def saved_settings(
     """
     settings = read_settings(out)
     if seeds is not None:
-        settings["seeds"] = list(seeds)
+        settings = settings.replace(seeds=tuple(seeds))
     for key, given, default in (("precision", precision, "float32"), ("device", device, "auto")):
-        ran = settings["dora"].get(key, default)
+        ran = settings.dora.get(key, default)
         if given is not None and given != ran:
             raise ValueError(
                 f"{out} was run with {key} {ran!r}, not {given!r}: leave --{key} out to go on with it, or use "
                 "another --out."
             )
     if methods is not None:
-        missing = [m for m in methods if m not in settings["methods"]]
+        missing = [m for m in methods if m not in settings.methods]
         if missing:
             raise ValueError(
-                f"{out} has not run {', '.join(missing)} (it has {', '.join(settings['methods'])}): add them "
-                f"with `sb3-dora run --out {out} --preset {settings['preset']} --methods {','.join(methods)}`."
+                f"{out} has not run {', '.join(missing)} (it has {', '.join(settings.methods)}): add them "
+                f"with `sb3-dora run --out {out} --preset {settings.preset} --methods {','.join(methods)}`."
             )
-        settings["methods"] = {m: settings["methods"][m] for m in methods}
+        settings = settings.replace(methods={m: settings.methods[m] for m in methods})
     return settings
 
 
@@ -201,7 +201,7 @@ def open_run(
     precision: str | None = None,
     device: str | None = None,
     local: bool = True,
-) -> tuple[Path, dict[str, Any]]:
+) -> tuple[Path, RunSettings]:
     """The run folder and the settings that some stages of it run with, every check made before any work.
 
     With ``collect`` among the stages (``sb3-dora run``), or a preset or env given, the settings are resolved
@@ -239,7 +239,7 @@ def open_run(
             device=device,
         )
     if stages != ("report",) and local:  # before the folder is made or anything runs
-        check_device_here(settings["dora"].get("device"))
+        check_device_here(settings.dora.get("device"))
     if "report" in stages:
         check_report_requirements(settings)  # before minutes of work, not after them
     if existing:
@@ -247,6 +247,6 @@ def open_run(
     if "collect" not in stages and not (out / "data").is_dir():  # nothing to write run.json for
         raise ValueError(
             f"No data in {out / 'data'}: the {'+'.join(stages)} stage works on a run's collected data; start the "
-            f"run with `sb3-dora run --out {out} --preset {settings['preset']}` (it collects first)."
+            f"run with `sb3-dora run --out {out} --preset {settings.preset}` (it collects first)."
         )
     return prepare_run(out, settings), settings

@@ -11,21 +11,13 @@ from __future__ import annotations
 import copy
 import importlib.util
 import os
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
-from sb3_dora.checkpoint import CHECKPOINT_EVERY_MINUTES, CHECKPOINT_EVERY_STEPS
 from sb3_dora.config import check_name, default_config_path, load_hyperparams, read_yaml_mapping
 from sb3_dora.data.storage import BEHAVIOUR_DESIGNS
-
-if TYPE_CHECKING:
-    pass
-
-
-#: Checkpoint frequency of the trainings (a preset's ``checkpoint:`` and the command line replace it; not part
-#: of a run's identity: changing it never refuses a run folder).
-DEFAULT_CHECKPOINT = {"every_steps": CHECKPOINT_EVERY_STEPS, "every_minutes": CHECKPOINT_EVERY_MINUTES}
+from sb3_dora.pipeline.run_settings import DEFAULT_CHECKPOINT, RunSettings, thaw
 
 
 def load_presets(config: str | os.PathLike | None = None) -> dict[str, dict[str, Any]]:
@@ -62,23 +54,24 @@ def _section(path: Path, key: str, default: dict[str, Any]) -> dict[str, Any]:
     return dict(section)
 
 
-def merge(base: dict[str, Any], replacements: dict[str, Any]) -> dict[str, Any]:
+def merge(base: Mapping[str, Any], replacements: Mapping[str, Any]) -> dict[str, Any]:
     """``base`` with ``replacements``, nested mappings merged key by key (``policy_kwargs`` keeps its ``net_arch``
     when a method sets its encoder class), anything else replaced.
 
-    :return: a new dict
+    :return: a new dict of fresh dicts and lists (:func:`~sb3_dora.pipeline.run_settings.thaw`), whatever the
+        inputs (frozen settings among them)
     """
-    merged = copy.deepcopy(base)
+    merged = thaw(base)
     for key, value in replacements.items():
-        if isinstance(value, dict) and isinstance(merged.get(key), dict):
+        if isinstance(value, Mapping) and isinstance(merged.get(key), dict):
             merged[key] = merge(merged[key], value)
         else:
-            merged[key] = copy.deepcopy(value)
+            merged[key] = thaw(value)
     return merged
 
 
 def resolve_methods(
-    chosen: Sequence[str] | dict[str, Any], registry: dict[str, dict[str, Any]], where: str
+    chosen: Sequence[str] | Mapping[str, Any], registry: Mapping[str, Mapping[str, Any]], where: str
 ) -> dict[str, dict[str, Any]]:
     """The registry entries of the chosen methods, with a preset's own replacements for each.
 
@@ -88,7 +81,7 @@ def resolve_methods(
     :return: method name -> its entries, in the chosen order
     :raises ValueError: for a method the registry does not define, or no method at all
     """
-    chosen = dict(chosen) if isinstance(chosen, dict) else {name: {} for name in chosen}
+    chosen = dict(chosen) if isinstance(chosen, Mapping) else {name: {} for name in chosen}
     if not chosen:
         raise ValueError(f"{where} names no method: give at least one of {', '.join(registry)}.")
     unknown = [name for name in chosen if name not in registry]
@@ -107,29 +100,30 @@ ALGORITHMS = ("dora", "promptdt")
 SHARED_SETTINGS = ("device", "precision", "verbose")
 
 
-def method_settings(settings: dict[str, Any], method: str) -> dict[str, Any]:
+def method_settings(settings: RunSettings, method: str) -> dict[str, Any]:
     """The constructor arguments of one method of a run: for DORA's methods, the run's ``dora`` with the method's
     entries, and the method's ``per_env`` entries for the run's env (EDAC's ensemble size differs between
     families); a method of another ``algorithm`` (Prompt-DT) gets its own entries and the run's
     :data:`SHARED_SETTINGS` only.
 
-    :return: the keyword arguments, without ``algorithm`` (see :func:`method_algorithm`); an ``n_timesteps``
-        among them is the method's own training budget (Prompt-DT's), replacing the run's
+    :return: the keyword arguments (fresh dicts and lists, the caller's to change), without ``algorithm`` (see
+        :func:`method_algorithm`); an ``n_timesteps`` among them is the method's own training budget
+        (Prompt-DT's), replacing the run's
     :raises ValueError: if the run has no such method
     """
-    if method not in settings["methods"]:
-        raise ValueError(f"The run has no method {method!r}; its methods are {', '.join(settings['methods'])}.")
-    entries = dict(settings["methods"][method])
+    if method not in settings.methods:
+        raise ValueError(f"The run has no method {method!r}; its methods are {', '.join(settings.methods)}.")
+    entries = thaw(settings.methods[method])
     entries.pop("data", None)  # which data it trains on: method_data
     per_env = entries.pop("per_env", None) or {}
     algorithm = entries.pop("algorithm", "dora")
     if algorithm != "dora":
-        base = {k: settings["dora"][k] for k in SHARED_SETTINGS if k in settings["dora"]}
-        return merge(merge(base, entries), per_env.get(settings["env_id"]) or {})
+        base = {k: settings.dora[k] for k in SHARED_SETTINGS if k in settings.dora}
+        return merge(merge(base, entries), per_env.get(settings.env_id) or {})
     from sb3_dora.dora.dora import upgrade_dora_arguments
     from sb3_dora.learners import DEFAULT_LEARNER, inherited_learner_kwargs
 
-    base, own = settings["dora"], merge(entries, per_env.get(settings["env_id"]) or {})
+    base, own = thaw(settings.dora), merge(entries, per_env.get(settings.env_id) or {})
     kwargs = merge(base, own)
     # The run's learner_kwargs are written for its own learner (CQL's): a method that names another learner takes
     # of them those its learner has (COMBO CQL's, EDAC none), then its own entries.
@@ -146,22 +140,22 @@ def method_settings(settings: dict[str, Any], method: str) -> dict[str, Any]:
 DATA_KEYS = ("fraction", "mode", "seed", "tasks")
 
 
-def method_data(settings: dict[str, Any], method: str) -> dict[str, Any] | None:
+def method_data(settings: RunSettings, method: str) -> dict[str, Any] | None:
     """
     :return: the ``data:`` entry of one method of a run (``fraction``, ``mode``, ``seed``, ``tasks``: see
         :meth:`~sb3_dora.data.MultiTaskDataset.subset`), or None when it trains on all the run's data
     """
-    return settings["methods"][method].get("data") or None
+    return thaw(settings.methods[method].get("data")) or None
 
 
-def method_algorithm(settings: dict[str, Any], method: str) -> type:
+def method_algorithm(settings: RunSettings, method: str) -> type:
     """:return: the algorithm class of one method of a run (:class:`~sb3_dora.DORA` unless it names another).
 
     :raises ValueError: for an unknown algorithm
     """
     from sb3_dora import DORA, PromptDT
 
-    name = settings["methods"].get(method, {}).get("algorithm", "dora")
+    name = settings.methods.get(method, {}).get("algorithm", "dora")
     if name not in ALGORITHMS:
         raise ValueError(f"Method {method!r} names unknown algorithm {name!r}: use one of {', '.join(ALGORITHMS)}.")
     return {"dora": DORA, "promptdt": PromptDT}[name]
@@ -212,8 +206,9 @@ def resolve_settings(
     methods: Sequence[str] | None = None,
     precision: str | None = None,
     device: str | None = None,
-) -> dict[str, Any]:
-    """The settings of a run: the env's DORA entry with the preset's replacements, and the methods it runs.
+) -> RunSettings:
+    """The settings of a run, resolved once: the env's DORA entry with the preset's replacements, and the methods
+    it runs (the registry's entries with ``per_env``, the preset's ``methods`` and ``method_overrides``).
 
     :param env_id: the family id, or None for the preset's ``env``
     :param preset: a preset name of the config (``quickstart``, ``cpu``, ``paper``, ...)
@@ -223,10 +218,7 @@ def resolve_settings(
     :param precision: ``"float32"`` or ``"bfloat16"`` for every training (default the config's)
     :param device: the trainings' device (:func:`check_device`; default the config's, ``auto``); a method whose
         device is a GPU asks a Ray backend for one
-    :return: ``env_id``, ``preset``, ``seeds``, ``methods`` (name -> registry entries), ``checkpoint``
-        (``every_steps``, ``every_minutes`` of the trainings' checkpoints), ``collect`` (tasks,
-        transitions, sac), ``dora`` (constructor arguments shared by the methods), ``n_timesteps`` (CQL steps),
-        ``evaluate`` (protocols, n_episodes)
+    :return: the settings, frozen
     :raises ValueError: for an unknown preset or method, a preset without env and no env given, or unknown keys
     """
     config_path = Path(config) if config is not None else default_config_path("dora")
@@ -288,19 +280,18 @@ def resolve_settings(
     if unknown:
         raise ValueError(f"Preset {preset!r}: method_overrides names unknown method(s) {', '.join(unknown)}.")
     resolved = {name: merge(entries, overrides.get(name) or {}) for name, entries in resolved.items()}
-    settings = {
-        "env_id": env_id,
-        "preset": preset,
-        "seeds": seeds,
-        "methods": resolved,
-        "checkpoint": checkpoint,
-        "collect": collect,
-        "dora": dora,
-        "n_timesteps": n_timesteps,
-        "evaluate": evaluate,
-    }
-    if curve is not None:  # only then: the run folders of presets without curves keep their identity
-        settings["curve"] = curve
+    settings = RunSettings(
+        env_id=env_id,
+        preset=preset,
+        seeds=tuple(seeds),
+        methods=resolved,
+        checkpoint=checkpoint,
+        collect=collect,
+        dora=dora,
+        n_timesteps=n_timesteps,
+        evaluate=evaluate,
+        curve=curve,
+    )
     for method in resolved:
         check_method_arguments(settings, method, f"Preset {preset!r}, method {method!r}")
     return settings
@@ -330,7 +321,7 @@ def _evaluate_settings(preset: str, evaluate: dict[str, Any] | None) -> dict[str
     return evaluate
 
 
-def check_method_arguments(settings: dict[str, Any], method: str, where: str) -> None:
+def check_method_arguments(settings: RunSettings, method: str, where: str) -> None:
     """Refuse, before any work, an entry that is not an argument of the method's algorithm (a typo in a config
     would otherwise surface as a TypeError once its training starts, or never, for an entry popped on the way).
 
@@ -385,13 +376,13 @@ REPORT_PACKAGES = {
 }
 
 
-def check_report_requirements(settings: dict[str, Any]) -> None:
+def check_report_requirements(settings: RunSettings) -> None:
     """Fail before any work when the report stage would fail for a missing optional package.
 
     :param settings: the run's settings (scikit-learn is needed only when a method's z has more than 2 dimensions)
     :raises ValueError: naming the missing packages, what needs them and the pip command that installs them
     """
-    wide = any(method_settings(settings, m).get("latent_dim", 2) > 2 for m in settings["methods"])
+    wide = any(method_settings(settings, m).get("latent_dim", 2) > 2 for m in settings.methods)
     missing = [
         (name, why, extra)
         for name, (why, extra) in REPORT_PACKAGES.items()

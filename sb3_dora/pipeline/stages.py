@@ -32,6 +32,7 @@ from sb3_dora.pipeline.run_folder import (
     prepare_run,
     write_csv,
 )
+from sb3_dora.pipeline.run_settings import thaw
 from sb3_dora.pipeline.settings import (
     DATA_KEYS,
     DEFAULT_CHECKPOINT,
@@ -43,6 +44,7 @@ from sb3_dora.pipeline.settings import (
 )
 
 if TYPE_CHECKING:
+    from sb3_dora.pipeline.run_settings import RunSettings
     from sb3_dora.tracking import Tracking
 
 
@@ -51,7 +53,7 @@ LOG_FORMATS = ["csv", "tensorboard"] if importlib.util.find_spec("tensorboard") 
 
 
 def collect_stage(
-    out: Path, settings: dict[str, Any], n_jobs: int = 1, progress_bar: bool = True, backend: Backend | None = None
+    out: Path, settings: RunSettings, n_jobs: int = 1, progress_bar: bool = True, backend: Backend | None = None
 ) -> Path:
     """Stage 1: the behaviour data in ``out/data`` (finished tasks are kept and skipped; an unfinished task goes
     on from its checkpoint, written every 10,000 SAC steps or 10 minutes and on Ctrl-C or SIGTERM).
@@ -62,9 +64,9 @@ def collect_stage(
     """
     from sb3_dora.data.collect import collect
 
-    spec = settings["collect"]
+    spec = thaw(settings.collect)  # plain dicts and lists: they become the data's identity (meta.json)
     collect(
-        settings["env_id"],
+        settings.env_id,
         out / "data",
         design=spec.get("design", BEHAVIOUR_DESIGNS[0]),
         tasks=spec.get("tasks"),
@@ -78,7 +80,7 @@ def collect_stage(
     return out / "data"
 
 
-def training_data(out: Path, settings: dict[str, Any], method: str) -> Path | Any:
+def training_data(out: Path, settings: RunSettings, method: str) -> Path | Any:
     """What one method of a run trains on: the run's data folder, or the part of it that the method's ``data:``
     entry names (:meth:`~sb3_dora.data.MultiTaskDataset.subset`, taken again at each training and resume from the
     same collected data, so a study never collects anything twice).
@@ -100,7 +102,7 @@ def training_data(out: Path, settings: dict[str, Any], method: str) -> Path | An
 
 def train_stage(
     out: Path,
-    settings: dict[str, Any],
+    settings: RunSettings,
     method: str,
     seed: int,
     progress_bar: bool = True,
@@ -128,10 +130,10 @@ def train_stage(
     if path.is_file():
         return path
     kwargs, algorithm = method_settings(settings, method), method_algorithm(settings, method)
-    n_timesteps = int(float(kwargs.pop("n_timesteps", settings["n_timesteps"])))  # a method's own budget
+    n_timesteps = int(float(kwargs.pop("n_timesteps", settings.n_timesteps)))  # a method's own budget
     if not (out / "data").is_dir():
         raise ValueError(f"No data in {out / 'data'}: run `sb3-dora run --out {out}` (or its collect stage) first.")
-    every = {**DEFAULT_CHECKPOINT, **(settings.get("checkpoint") or {}), **(checkpoint or {})}
+    every = {**DEFAULT_CHECKPOINT, **(settings.checkpoint or {}), **(checkpoint or {})}
     ckpt = checkpoint_path(out, method, seed)
     device = kwargs.get("device", "auto")
     data = training_data(out, settings, method)
@@ -149,10 +151,10 @@ def train_stage(
     if track is not None:
         from sb3_dora.tracking import tracked_training
 
-        config = {**kwargs, "env_id": settings["env_id"], "preset": settings.get("preset"), "method": method}
+        config = {**kwargs, "env_id": settings.env_id, "preset": settings.preset, "method": method}
         config.update(seed=seed, n_timesteps=n_timesteps, algorithm=algorithm.__name__)
         config["data"] = method_data(settings, method)
-        name = f"{settings['env_id']}__{method}__{seed}"
+        name = f"{settings.env_id}__{method}__{seed}"
         tracked = tracked_training(model.logger, logs, track, name, config, resume=resumed)
     try:
         with tracked:
@@ -173,17 +175,17 @@ def train_stage(
     return path
 
 
-def _curve_callback(out: Path, settings: dict[str, Any], method: str, seed: int) -> Any:
+def _curve_callback(out: Path, settings: RunSettings, method: str, seed: int) -> Any:
     """The training's learning-curve callback (:mod:`sb3_dora.curves`), or None when the settings ask for none.
     Its returns are normalised by the whole run's data, as the final evaluation's are."""
     from sb3_dora.curves import LearningCurveCallback
     from sb3_dora.data.dataset import MultiTaskDataset
 
-    spec = settings.get("curve")
-    if spec is None:
+    if settings.curve is None:
         return None
+    spec = thaw(settings.curve)
     return LearningCurveCallback(
-        settings["env_id"],
+        settings.env_id,
         spec["eval_every_steps"],
         MultiTaskDataset.load(out / "data").return_range(),
         protocols=spec["protocols"],
@@ -191,12 +193,12 @@ def _curve_callback(out: Path, settings: dict[str, Any], method: str, seed: int)
         seed=seed,
         label=method,
         path=curve_path(out, method, seed),
-        max_episode_steps=settings["evaluate"].get("max_episode_steps"),
+        max_episode_steps=settings.evaluate.get("max_episode_steps"),
     )
 
 
 def evaluate_stage(
-    out: Path, settings: dict[str, Any], method: str, seed: int, progress_bar: bool = True
+    out: Path, settings: RunSettings, method: str, seed: int, progress_bar: bool = True
 ) -> tuple[Path, Path]:
     """Stage 3: evaluate one model under the preset's protocols (skipped when done).
 
@@ -219,10 +221,10 @@ def evaluate_stage(
         )
     model = method_algorithm(settings, method).load(path, device="cpu")
     return_range = MultiTaskDataset.load(out / "data", history_len=model.history_len).return_range()
-    spec = settings["evaluate"]
+    spec = thaw(settings.evaluate)
     episodes, trace = evaluate(
         model,
-        settings["env_id"],
+        settings.env_id,
         protocols=spec["protocols"],
         return_range=return_range,
         n_episodes=int(spec.get("n_episodes", 1)),
@@ -244,7 +246,7 @@ RUN_STAGES = ("train", "evaluate")
 def _stages_job(
     root: Path,
     stages: tuple[str, ...],
-    settings: dict[str, Any],
+    settings: RunSettings,
     method: str,
     seed: int,
     progress_bar: bool,
@@ -273,7 +275,7 @@ def _stages_job(
 
 def stage_jobs(
     out: Path,
-    settings: dict[str, Any],
+    settings: RunSettings,
     stages: Sequence[str],
     progress_bar: bool = False,
     checkpoint: dict[str, Any] | None = None,
@@ -291,9 +293,9 @@ def stage_jobs(
     if unknown:
         raise ValueError(f"Unknown stages {unknown}: use {', '.join(RUN_STAGES)}.")
     jobs = []
-    device = settings["dora"].get("device", "auto")
-    for method in settings["methods"]:
-        for seed in settings["seeds"]:
+    device = settings.dora.get("device", "auto")
+    for method in settings.methods:
+        for seed in settings.seeds:
             model = str(model_path(Path(), method, seed))
             episodes, trace = (str(p) for p in eval_paths(Path(), method, seed))
             finished = {"train": out / model, "evaluate": out / episodes}
@@ -319,7 +321,7 @@ def stage_jobs(
 
 def run_stages(
     out: Path,
-    settings: dict[str, Any],
+    settings: RunSettings,
     stages: Sequence[str],
     backend: Backend | None = None,
     progress_bar: bool = True,
@@ -355,7 +357,7 @@ STAGES = ("collect", *RUN_STAGES, "report")
 
 def execute(
     out: Path,
-    settings: dict[str, Any],
+    settings: RunSettings,
     stages: Sequence[str],
     *,
     backend: Backend | None = None,
@@ -461,7 +463,7 @@ def run(
 
 def run_everything(
     out: str | os.PathLike,
-    settings: dict[str, Any],
+    settings: RunSettings,
     *,
     n_jobs: int = 1,
     progress_bar: bool = True,

@@ -50,6 +50,7 @@ def test_collected_end_to_end(collected: Path) -> None:
     assert dataset.return_range()[0] < dataset.return_range()[1]
 
 
+@pytest.mark.smoke
 def test_saved_sac_model_loads_and_acts(collected: Path) -> None:
     from stable_baselines3 import SAC
 

@@ -63,6 +63,7 @@ def test_minari_lists_and_loads_each_task_by_id(in_root: Path) -> None:
     assert metadata["task"]["index"] == 1 and metadata["collection"]["n_transitions"] == 200
 
 
+@pytest.mark.smoke
 def test_the_minari_cli_lists_the_tasks(in_root: Path) -> None:
     from minari.cli import app
     from typer.testing import CliRunner

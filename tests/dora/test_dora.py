@@ -13,7 +13,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
-from conftest import TINY_DORA
+from conftest import TINY_DORA, tiny_dora
 from stable_baselines3.common.callbacks import EvalCallback
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.logger import configure
@@ -280,10 +280,10 @@ def test_missing_dataset_is_a_clear_error(trained_dora: DORA, tmp_path: Path) ->
 
 
 def test_authors_variants_train(random_collected: Path) -> None:
-    variants = dict(
-        critic_task_mean_noise=0.005, authors_growing_buffer=True, learner_kwargs=dict(authors_cql_logsumexp=True)
-    )
+    learner_kwargs = {**TINY_DORA["learner_kwargs"], "authors_cql_logsumexp": True}
+    variants = dict(critic_task_mean_noise=0.005, authors_growing_buffer=True, learner_kwargs=learner_kwargs)
     kwargs = {**TINY_DORA, "encoder_steps": 20}
+    del kwargs["learner_kwargs"]
     kwargs["policy_kwargs"] = dict(
         net_arch=[16], context_encoder_kwargs=dict(authors_distortion=True, authors_debias=True)
     )
@@ -426,6 +426,7 @@ def test_authors_growing_buffer_grows_by_one_transition_per_step(
     assert sizes == [20_001, 20_002, 20_003]
 
 
+@pytest.mark.smoke
 @pytest.mark.parametrize("name", ["DoraEncoder", *sorted(ENCODERS), "NoContextEncoder"])
 def test_bfloat16_training_is_finite_and_saves_a_float32_model(
     name: str, random_collected: Path, tmp_path: Path
@@ -467,8 +468,7 @@ def test_bfloat16_on_a_cpu_without_a_bfloat16_matmul_is_warned_of(
 ) -> None:
     for probe in ("_is_amx_tile_supported", "_is_avx512_bf16_supported"):
         monkeypatch.setattr(th.cpu, probe, lambda: False)
-    # TINY_DORA in today's form: its cql_n_actions among DORA's own would add a DeprecationWarning.
-    tiny = upgrade_dora_arguments(TINY_DORA, warn=False)
+    tiny = TINY_DORA  # today's form: a DeprecationWarning would be caught below as well
     with pytest.warns(UserWarning, match="emulated.*use precision='float32'"):
         DORA(dataset=random_collected, **tiny, precision="bfloat16")
     with warnings.catch_warnings():
@@ -509,7 +509,8 @@ SYNC_FREE_ENCODERS = {
 
 def _sync_free_dora(dataset: Path, encoder: str, **kwargs) -> DORA:
     latent_dim, policy_kwargs = SYNC_FREE_ENCODERS[encoder]
-    kwargs = {**TINY_DORA, "latent_dim": latent_dim, **kwargs}
+    base = tiny_dora(kwargs.pop("learner"), {}) if "learner" in kwargs else TINY_DORA
+    kwargs = {**base, "latent_dim": latent_dim, **kwargs}
     return DORA(dataset=dataset, **{**kwargs, "policy_kwargs": {**kwargs["policy_kwargs"], **policy_kwargs}})
 
 

@@ -130,6 +130,7 @@ def test_authors_distortion_masks_the_unseen_tasks_out() -> None:
         assert th.equal(encoder.task_means[[1, 2, 4]], before[[1, 2, 4]])
 
 
+@pytest.mark.smoke
 def test_leaky_relu_token_layer() -> None:
     assert isinstance(_encoder(token_activation="leaky_relu").token_layer[1], th.nn.LeakyReLU)
     assert isinstance(_encoder().token_layer[1], th.nn.ReLU)

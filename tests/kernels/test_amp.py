@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pytest
 import torch as th
 
 from sb3_dora.kernels.amp import autocast_off, compute_dtype
@@ -18,6 +19,7 @@ def test_the_compute_dtype_is_autocasts_inside_it_and_the_tensors_outside() -> N
         assert (x.float() @ x.float()).dtype == th.bfloat16
 
 
+@pytest.mark.smoke
 def test_a_device_without_autocast_gets_an_empty_region() -> None:
     assert not th.amp.is_autocast_available("meta")
     with autocast_off("meta"):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pytest
 import torch as th
 
 from sb3_dora.kernels.bits import relu_, relu_backward_
@@ -25,6 +26,7 @@ def test_the_relu_backward_zeroes_the_gradient_in_place_where_the_output_is_zero
         assert th.equal(result, th.tensor([0.0, 0.0, 3.0, -4.0, 5.0, 0.0], dtype=dtype))
 
 
+@pytest.mark.smoke
 def test_the_relu_kernels_off_cpus_are_valid_calls_of_the_float_kernels() -> None:
     # No GPU in CI: the meta device takes the non-CPU branches and checks each call's arguments and shapes.
     output, grad = th.empty(2, 7, 3, device="meta"), th.empty(2, 7, 3, device="meta")

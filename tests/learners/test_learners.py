@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 import pytest
 import torch as th
-from conftest import TINY_DORA
+from conftest import TINY_DORA, tiny_dora
 
 import sb3_dora
 from sb3_dora import DORA
@@ -175,8 +175,7 @@ def test_the_penalty_samples_share_one_actor_pass_and_draw_independently(random_
 
 
 def test_edac_trains_saves_and_loads(random_collected: Path, tmp_path: Path) -> None:
-    kwargs = {**TINY_DORA, "encoder_steps": 20}
-    model = DORA(dataset=random_collected, learner="edac", learner_kwargs=dict(n_critics=5, eta=1.0), **kwargs)
+    model = DORA(dataset=random_collected, **tiny_dora("edac", dict(n_critics=5, eta=1.0), encoder_steps=20))
     critic_layers = [m for m in model.policy.critic.net if hasattr(m, "weight")]
     assert model.policy.n_critics == 5 and critic_layers[0].weight.shape[0] == 5
     assert bool((critic_layers[0].bias == 0.1).all()) and float(critic_layers[-1].weight.detach().abs().max()) <= 3e-3
@@ -333,9 +332,8 @@ def test_under_autocast_the_dynamics_output_layer_stays_float32() -> None:
 
 @pytest.fixture(scope="module")
 def combo_model(random_collected: Path) -> DORA:
-    kwargs = {**TINY_DORA, "encoder_steps": 10}
     combo = dict(rollout_batch_size=64, rollout_length=3, rollout_freq=5, dynamics_hidden=[16], dynamics_max_epochs=3)
-    model = DORA(dataset=random_collected, learner="combo", learner_kwargs=combo, **kwargs)
+    model = DORA(dataset=random_collected, **tiny_dora("combo", combo, encoder_steps=10))
     model.learn(6)
     return model
 
@@ -424,11 +422,12 @@ def test_a_cql_update_by_hand_on_constant_critics(random_collected: Path) -> Non
         ("combo", dict(rollout_batch_size=32, rollout_length=2, dynamics_hidden=[16], dynamics_max_epochs=2)),
     ],
 )
+@pytest.mark.smoke
 def test_the_learners_train_in_bfloat16_and_save_float32(
     learner: str, learner_kwargs: dict, random_collected: Path, tmp_path: Path
 ) -> None:
-    kwargs = {**TINY_DORA, "encoder_steps": 5, "precision": "bfloat16", "policy_kwargs": dict(net_arch=[16])}
-    model = DORA(dataset=random_collected, learner=learner, learner_kwargs=learner_kwargs, **kwargs)
+    kwargs = dict(encoder_steps=5, precision="bfloat16", policy_kwargs=dict(net_arch=[16]))
+    model = DORA(dataset=random_collected, **tiny_dora(learner, learner_kwargs, **kwargs))
     logs = []
     model._accumulate = lambda step_logs: logs.append(step_logs)
     model.learn(5)

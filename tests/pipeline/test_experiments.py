@@ -101,7 +101,7 @@ def test_the_papers_experiments_resolve_to_the_settings_they_name() -> None:
     settings, trained_as = variant["table5"]
     assert pipeline.method_data(settings, "promptdt-half") == {"fraction": 0.5}
     assert pipeline.method_data(settings, "promptdt") is None
-    assert settings["methods"]["promptdt-half"]["algorithm"] == "promptdt"
+    assert settings.methods["promptdt-half"]["algorithm"] == "promptdt"
     settings, trained_as = variant["table6"]
     assert pipeline.method_data(settings, "dora-tasks5") == {"tasks": [0, 1, 2, 3, 4]}
     assert pipeline.method_data(settings, "dora-tasks8") == {"tasks": list(range(8))}
@@ -111,8 +111,8 @@ def test_the_papers_experiments_resolve_to_the_settings_they_name() -> None:
     assert kwargs["policy_kwargs"]["context_encoder_kwargs"] == {"distortion_weight": 0.0}
     assert kwargs["policy_kwargs"]["net_arch"] == [128, 128]  # the preset's network is kept
     settings, _ = variant["omrl-context"]
-    assert {"iid-context", "ood-context"} <= set(settings["evaluate"]["protocols"])
-    assert list(settings["methods"]) == ["escp", "focal", "corro", "dora"]
+    assert {"iid-context", "ood-context"} <= set(settings.evaluate["protocols"])
+    assert list(settings.methods) == ["escp", "focal", "corro", "dora"]
     # On Pendulum-gravity (beta 1) the other beta variant is DORA itself.
     _, trained_as, _ = experiments.resolve_experiment("beta", preset="quickstart")
     assert trained_as["dora-beta1"] == "dora" and trained_as["dora-beta0.2"] == "dora-beta0.2"

@@ -96,13 +96,13 @@ def test_bad_presets_are_named(tiny_config: Path) -> None:
     with pytest.raises(ValueError, match="names no env"):
         pipeline.resolve_settings(preset="paper")
     paper = pipeline.resolve_settings(env_id="DoraCheetahGravity-v0", preset="paper")
-    assert paper["dora"]["beta"] == 0.2 and paper["dora"]["encoder_steps"] == 2_000_000
-    assert paper["seeds"] == [0, 1, 2, 3, 4]
+    assert paper.dora["beta"] == 0.2 and paper.dora["encoder_steps"] == 2_000_000
+    assert paper.seeds == (0, 1, 2, 3, 4)
     for name in packaged:  # every packaged preset resolves, with its own env or one given
         settings = pipeline.resolve_settings(env_id="DoraPendulumActuator-v0" if name == "paper" else None, preset=name)
-        assert settings["n_timesteps"] > 0 and settings["methods"]
+        assert settings.n_timesteps > 0 and settings.methods
     shared = pipeline.resolve_settings(preset="context-value-shared")
-    assert shared["collect"]["design"] == "shared" and shared["curve"]["eval_every_steps"] == 2000
+    assert shared.collect["design"] == "shared" and shared.curve["eval_every_steps"] == 2000
 
 
 @pytest.mark.parametrize(
@@ -282,7 +282,7 @@ def test_the_device_reaches_every_training_and_a_gpu_asks_ray_for_one(tmp_path: 
     for device in ("cpu", "auto"):
         settings = pipeline.resolve_settings(preset="quickstart", methods=methods, device=device)
         assert {job.gpus for job in pipeline.stage_jobs(tmp_path, settings, ["train"])} == {0.0}
-    assert "device" not in pipeline.resolve_settings(preset="quickstart")["dora"]  # the config's, SB3's auto
+    assert "device" not in pipeline.resolve_settings(preset="quickstart").dora  # the config's, SB3's auto
     with pytest.raises(ValueError, match="Unknown device 'gpu0': use auto, cpu, cuda or cuda:N"):
         pipeline.resolve_settings(preset="quickstart", device="gpu0")
 

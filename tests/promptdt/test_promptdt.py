@@ -153,6 +153,7 @@ def test_a_saved_prompt_dt_trains_on_exactly_as_the_uninterrupted_one(tmp_path: 
     assert resumed.optimizer.param_groups[0]["lr"] == straight.optimizer.param_groups[0]["lr"]
 
 
+@pytest.mark.smoke
 def test_prompt_dt_trains_in_bfloat16_and_saves_float32(tmp_path: Path) -> None:
     model = PromptDT(dataset=two_tasks(), **{**SMALL, "precision": "bfloat16"})
     logs = []
@@ -175,6 +176,7 @@ def test_prompt_dt_checks_its_precision_as_dora_does(monkeypatch: pytest.MonkeyP
         PromptDT(dataset=two_tasks(), **{**SMALL, "precision": "bfloat16"})
 
 
+@pytest.mark.smoke
 def test_a_prompt_dt_step_keeps_every_tensor_on_the_models_device() -> None:
     # The meta device stands in for a GPU, as in test_dora.py: a tensor made on the CPU by mistake fails here.
     model = PromptDT(dataset=two_tasks(), **{**SMALL, "device": "meta"})
@@ -183,6 +185,7 @@ def test_a_prompt_dt_step_keeps_every_tensor_on_the_models_device() -> None:
     assert set(logs) == {"action_loss", "reward_loss"} and {t.device.type for t in logs.values()} == {"meta"}
 
 
+@pytest.mark.smoke
 def test_sb3_evaluate_policy_drives_prompt_dt(random_collected: Path) -> None:
     import gymnasium as gym
     from stable_baselines3.common.evaluation import evaluate_policy
