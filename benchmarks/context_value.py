@@ -9,7 +9,9 @@ Each folder is a run of ``sb3-dora experiment context-value`` (preset ``context-
 - the final evaluation's IQM per method on every protocol of the run;
 - the behaviour data: per task, the best and the median finished-episode return, and their spread over the tasks
   (the confound's size: under the per-task design each task's data has its own quality);
-- the wall time the run took, read from the ``/usr/bin/time -v`` log beside it when there is one.
+- the wall time the run took, read from the ``/usr/bin/time -v`` log beside it when there is one;
+- the run's learning-curve figure (its report's ``figures/learning_curves.png``), copied beside the page into
+  ``PAGE_figures/RUN.png``.
 
     python benchmarks/context_value.py runs/cv-pendulum runs/cv-pendulum-shared [--out PAGE.md] [--logs a.log,b.log]
 
@@ -23,6 +25,7 @@ from __future__ import annotations
 import argparse
 import json
 import re
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -71,8 +74,12 @@ def _wall_time(run: Path, log: Path | None) -> str:
     return f"{minutes:.0f} min from the first collected task to the last evaluation (no complete time log)"
 
 
-def run_section(run: Path, log: Path | None) -> list[str]:
-    """:return: the markdown lines of one run folder."""
+def run_section(run: Path, log: Path | None, figures: Path | None = None) -> list[str]:
+    """:return: the markdown lines of one run folder.
+
+    :param figures: a folder beside the page: the run's learning-curve figure is copied there (as ``RUN.png``)
+        and shown, when the run's report drew one
+    """
     settings = pipeline.read_settings(run)
     data, design = _data_table(run)
     methods = list(settings.methods)
@@ -110,6 +117,12 @@ def run_section(run: Path, log: Path | None) -> list[str]:
                     f"{'yes' if row.above_at_end else 'no'} | {row.iqm:.1f} | {row.reference_iqm:.1f} |"
                 )
         lines.append("")
+        drawn = run / "figures" / "learning_curves.png"
+        if figures is not None and drawn.is_file():
+            figures.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(drawn, figures / f"{run.name}.png")
+            caption = f"{settings.env_id}, {design} data: normalised return against gradient steps (IQM, 95% band)"
+            lines += [f"![{caption}]({figures.name}/{run.name}.png)", ""]
     results_file = run / "results.csv"
     if results_file.is_file():
         iqm = interquartile_means(pd.read_csv(results_file))
@@ -175,8 +188,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.code:
         lines.append(f"The runs' code: {args.code}.")
     lines.append("")
+    figures = args.out.parent / f"{args.out.stem}_figures"
     for run, log in zip(args.runs, logs, strict=True):
-        lines += run_section(run, log)
+        lines += run_section(run, log, figures)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text("\n".join(lines))
     print(args.out)

@@ -60,8 +60,10 @@ def freeze(value: Any) -> Any:
 
 
 def thaw(value: Any) -> Any:
-    """:return: a fresh copy of ``value`` with every mapping a dict and every tuple or list a list, recursively
-    (what YAML and JSON give, and what the algorithms' constructors take)."""
+    """
+    :return: a fresh copy of ``value`` with every mapping a dict and every tuple or list a list, recursively
+        (what YAML and JSON give, and what the algorithms' constructors take)
+    """
     if isinstance(value, Mapping):
         return {key: thaw(item) for key, item in value.items()}
     if isinstance(value, (list, tuple)):
@@ -107,8 +109,10 @@ class RunSettings:
         return dataclasses.replace(self, **changes)
 
     def to_dict(self) -> dict[str, Any]:
-        """:return: the JSON form, as ``run.json`` holds it (without ``curve`` when there is none, so that the run
-        folders of settings without curves keep their identity)"""
+        """
+        :return: the JSON form, as ``run.json`` holds it (without ``curve`` when there is none, so that the run
+            folders of settings without curves keep their identity)
+        """
         data = {field.name: thaw(getattr(self, field.name)) for field in dataclasses.fields(self)}
         if data["curve"] is None:
             del data["curve"]
