@@ -44,6 +44,8 @@ def _data_table(run: Path) -> tuple[pd.DataFrame, str]:
     for meta_file in sorted((run / "data").glob("task_*/meta.json")):
         meta = json.loads(meta_file.read_text())
         design = meta["collection"].get("design", "per-task")
+        if meta["collection"].get("shared_runs", 1) > 1:
+            design += f" ({meta['collection']['shared_runs']} runs)"
         returns = np.asarray(meta["episode_returns"], dtype=float)
         lengths = np.asarray(meta["episode_lengths"], dtype=int)
         rows.append(

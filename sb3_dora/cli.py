@@ -124,6 +124,7 @@ def _cmd_collect(args: argparse.Namespace) -> int:
         checkpoint=_checkpoint(args),
         design=args.design,
         namespace=args.namespace,
+        shared_runs=args.shared_runs,
     )
     family = folders[0].parent
     # Without --out, the namespace: every command takes it (and minari.load_dataset each task's id under it).
@@ -344,6 +345,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=BEHAVIOUR_DESIGNS[0],
         help="behaviour design: per-task (one SAC run per task, the paper's) or shared (one SAC run over all the "
         "tasks, the task redrawn every episode, so that the task does not identify the behaviour policy)",
+    )
+    collect.add_argument(
+        "--shared-runs",
+        type=int,
+        default=1,
+        help="the shared design's number of SAC runs, each recording 1/N of every task's transitions (N = the "
+        "number of tasks: each run as long as a per-task run, the behaviour's quality matched)",
     )
     collect.add_argument("--config", default=None, help="rl-zoo SAC config (default: zoo_configs/sac.yml)")
     collect.add_argument("--no-progress", action="store_true", help="no progress bar")

@@ -324,6 +324,20 @@ presets:
         batch_size: 128
         policy_kwargs:
           net_arch: [64, 64]
+  # The shared design at the per-task design's behaviour quality (beyond the paper): ten shared SAC runs of
+  # 20,000 steps each, as long as a per-task run, each recording 2,000 of every task's transitions. The task does
+  # not identify the behaviour, and the behaviour learned as much as a per-task run's: the confound alone removed.
+  context-value-shared-matched:
+    <<: *context_value
+    collect:
+      design: shared
+      shared_runs: 10
+      transitions: 20000
+      sac:
+        learning_starts: 2000
+        batch_size: 128
+        policy_kwargs:
+          net_arch: [64, 64]
   # The same data at half the training budget (10,000 CQL steps, a point every 1,000): where the oracle's lead,
   # if there is one, shows early, at half the CPU time.
   context-value-short:

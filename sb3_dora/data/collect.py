@@ -12,6 +12,10 @@ identity:
   datasets. Every task's data comes from the same sequence of policies, so the task no longer identifies the
   behaviour: what a context gains over no context is the dynamics'. A task's last episode is cut when its
   ``n_transitions`` are in (SAC sees a truncation there), so SAC runs exactly ``n_tasks * n_transitions`` steps.
+  With ``shared_runs=R`` (beyond the paper), R such runs of ``n_tasks * n_transitions / R`` steps each give every
+  task ``n_transitions / R`` transitions apiece: with R = n_tasks each run is as long as a per-task run, so the
+  behaviour's quality matches the per-task design's while the task still does not identify the behaviour (one long
+  shared run learns far more than ten short ones, which confounds a comparison of the two designs otherwise).
 
 A wrapper records each transition exactly as the env produced it (terminated and truncated kept apart, the true
 final observation kept), which is what the replay buffer holds, up to ``n_transitions`` per task.
@@ -22,8 +26,9 @@ written atomically when it is complete; a re-run skips finished tasks and collec
 writes a checkpoint every N steps or M minutes and on Ctrl-C or SIGTERM (:mod:`sb3_dora.data.sac_checkpoint`),
 and a re-run goes on from it to the data an uninterrupted run gives.
 
-Why one module of this length: both behaviour designs share the recorder, the SAC training loop with its
-checkpoints and the dataset writes; they differ in a few lines each.
+Why one module of this length: both behaviour designs (and the shared design's several runs) share the
+recorders, the SAC training loop with its checkpoints, the identity checks and the dataset writes; split, each
+design would need the others' internals.
 """
 
 from __future__ import annotations
@@ -45,6 +50,7 @@ from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 from tqdm.auto import tqdm
 
 import nonstationary_envs
+from sb3_dora.atomic import written_atomically
 from sb3_dora.backends import Backend, Job, Notify, make_backend, torch_threads
 from sb3_dora.checkpoint import CHECKPOINT_EVERY_MINUTES, CHECKPOINT_EVERY_STEPS, Checkpointer, load_latest
 from sb3_dora.checkpoint import report as report_notes
@@ -403,6 +409,134 @@ def collect_shared(
     return folders
 
 
+def shared_part_sizes(n_transitions: int, runs: int) -> list[int]:
+    """:return: the transitions per task that each of ``runs`` shared runs records (they add up to
+    ``n_transitions``; the first runs take one more when it does not divide)."""
+    base, extra = divmod(int(n_transitions), int(runs))
+    return [base + (1 if run < extra else 0) for run in range(int(runs))]
+
+
+def shared_part_path(out: str | os.PathLike, run: int) -> Path:
+    """:return: where a finished run of a multi-run shared design keeps its recorded transitions until every run is
+    finished (its final SAC model beside it, ``..._sac.zip``)."""
+    return Path(out) / CHECKPOINT_DIR / f"shared_{int(run)}.npz"
+
+
+def _part_model_path(part: Path) -> Path:
+    return part.with_name(f"{part.stem}_sac.zip")
+
+
+def collect_shared_run(
+    env_id: str,
+    tasks: Sequence[int],
+    out: str | os.PathLike,
+    n_transitions: int,
+    seed: int,
+    hyperparams: dict[str, Any],
+    runs: int,
+    run: int,
+    report: Callable[[int], None] | None = None,
+    checkpoint: dict[str, Any] | None = None,
+    on_checkpoint: Callable[[Path], None] | None = None,
+) -> Path:
+    """One run of a multi-run shared design (``shared_runs > 1``): SAC over ``tasks`` as :func:`collect_shared`'s
+    run, recording its part (:func:`shared_part_sizes`) of every task's transitions, kept in
+    :func:`shared_part_path` until :func:`write_shared_parts` joins the parts. Skipped when that part is there;
+    checkpointed and resumed as any run (``checkpoints/shared_RUN.zip``).
+
+    :param runs: the number of runs
+    :param run: this run's index (its seed and task draws are its own, :func:`shared_seed`)
+    :return: the part's path
+    """
+    part = shared_part_path(out, run)
+    settings = shared_settings(env_id, tasks, n_transitions, seed, hyperparams, runs=runs, run=run)
+    if part.is_file():
+        with np.load(part) as stored:
+            if json.loads(str(stored["settings"])) != settings:
+                raise DatasetError(
+                    f"{part} was recorded with other settings: delete {part.parent} to collect the run again."
+                )
+        return part
+    _, policy, sac_kwargs = sac_hyperparams(hyperparams)
+    tasks = [int(k) for k in tasks]
+    size, run_seed = shared_part_sizes(n_transitions, runs)[run], shared_seed(seed, run)
+    ckpt = shared_checkpoint_path(out, run)
+    check_checkpoints(ckpt, settings)
+
+    def make_env() -> gym.Env:
+        return SharedBehaviourRecorder(gym.make(env_id, split="train"), tasks, size, run_seed)
+
+    args = (sac_kwargs, run_seed, len(tasks) * size, ckpt, settings, report, checkpoint, on_checkpoint)
+    model = _train_sac(make_env, policy, *args)
+    recorder = _recorder(model, SharedBehaviourRecorder)
+    arrays = {f"task{k}__{key}": value for k in tasks for key, value in recorder.recorded(k).items()}
+    with written_atomically(_part_model_path(part)) as tmp:
+        model.save(tmp)
+    with written_atomically(part) as tmp, open(tmp, "wb") as file:  # the part last: its presence marks the run done
+        np.savez(file, settings=np.array(json.dumps(settings, sort_keys=True)), **arrays)
+    for path in checkpoint_files(ckpt.relative_to(out)):
+        (Path(out) / path).unlink(missing_ok=True)
+    return part
+
+
+def write_shared_parts(
+    env_id: str,
+    tasks: Sequence[int],
+    out: str | os.PathLike,
+    n_transitions: int,
+    seed: int,
+    hyperparams: dict[str, Any],
+    runs: int,
+    storage: str = "minari",
+    namespace: str | None = None,
+    minari_names: bool = False,
+) -> list[Path]:
+    """Join the parts of a multi-run shared design into one dataset per task: each task's transitions from run 0,
+    then run 1, ...; the last transition of every part but the last is marked ``truncated`` when its episode had
+    not ended (the next part begins with another run's reset, so an episode never spans two runs). Each task
+    folder's ``sac_model.zip`` is the last run's final model. The parts are removed once every task is written.
+
+    :return: the tasks' folders
+    """
+    tasks = [int(k) for k in tasks]
+    parts = [shared_part_path(out, run) for run in range(runs)]
+    collection = {**_collection_meta("shared", hyperparams, seed, shared_seed(seed), n_transitions), "tasks": tasks}
+    collection.update(shared_runs=int(runs), run_seeds=[shared_seed(seed, run) for run in range(runs)])
+    del collection["task_seed"]  # one seed per run instead
+    train_tasks = nonstationary_envs.task_set(env_id, "train")
+    probe = gym.make(env_id, split="train")
+    spaces = probe.observation_space, probe.action_space
+    probe.close()
+    folders = []
+    loaded = [dict(np.load(part)) for part in parts]
+    for k in tasks:
+        folder = Path(out) / task_dir_name(k, minari_names)
+        if not (folder / META_FILE).is_file():
+            segments = [{key: part[f"task{k}__{key}"] for key in ARRAY_KEYS} for part in loaded]
+            for segment in segments[:-1]:
+                if len(segment["truncated"]) and not segment["terminated"][-1]:
+                    segment["truncated"] = segment["truncated"].copy()
+                    segment["truncated"][-1] = True
+            arrays = {key: np.concatenate([segment[key] for segment in segments]) for key in ARRAY_KEYS}
+            task_info = {**train_tasks[k].to_dict(), "parameter": nonstationary_envs.parameter_name(env_id)}
+            meta = build_meta(arrays, env_id, {"split": "train", "task": k}, task_info, *spaces, collection)
+            model_file = _part_model_path(parts[-1])
+            folder = write_task_dataset(
+                out,
+                arrays,
+                meta,
+                extra_files={MODEL_FILE: lambda tmp, src=model_file: shutil.copyfile(src, tmp)},
+                storage=storage,
+                namespace=namespace,
+                minari_names=minari_names,
+            )
+        folders.append(folder)
+    for part in parts:  # only once every dataset is in place
+        _part_model_path(part).unlink(missing_ok=True)
+        part.unlink(missing_ok=True)
+    return folders
+
+
 def _write_task(
     out: str | os.PathLike,
     recorder: gym.Wrapper,
@@ -481,32 +615,41 @@ def _collection_meta(design: str, hyperparams: dict[str, Any], seed: int, run_se
     }
 
 
-def shared_seed(seed: int) -> int:
-    """:return: the seed of the shared design's SAC run (and of its task draws), derived from the collection seed."""
-    return int(np.random.SeedSequence([int(seed), 0x5EED]).generate_state(1)[0] % (2**31))
+def shared_seed(seed: int, run: int = 0) -> int:
+    """:return: the seed of a shared design's SAC run (and of its task draws), derived from the collection seed
+    (run 0's is the one-run design's)."""
+    entropy = [int(seed), 0x5EED] if run == 0 else [int(seed), 0x5EED, int(run)]
+    return int(np.random.SeedSequence(entropy).generate_state(1)[0] % (2**31))
 
 
-def shared_checkpoint_path(out: str | os.PathLike) -> Path:
-    """:return: where an unfinished shared-design run keeps its checkpoint (and the previous one beside it)."""
-    return Path(out) / CHECKPOINT_DIR / "shared.zip"
+def shared_checkpoint_path(out: str | os.PathLike, run: int | None = None) -> Path:
+    """:return: where an unfinished shared-design run keeps its checkpoint (and the previous one beside it): the
+    one-run design's, or run ``run``'s of several."""
+    return Path(out) / CHECKPOINT_DIR / ("shared.zip" if run is None else f"shared_{int(run)}.zip")
 
 
 def shared_settings(
-    env_id: str, tasks: Sequence[int], n_transitions: int, seed: int, hyperparams: dict[str, Any]
+    env_id: str,
+    tasks: Sequence[int],
+    n_transitions: int,
+    seed: int,
+    hyperparams: dict[str, Any],
+    runs: int = 1,
+    run: int | None = None,
 ) -> dict[str, Any]:
-    """:return: what identifies a shared-design run, as its checkpoint records it (JSON-compatible)."""
-    return json.loads(
-        json.dumps(
-            {
-                "env": env_id,
-                "design": "shared",
-                "tasks": [int(k) for k in tasks],
-                "transitions": int(n_transitions),
-                "seed": int(seed),
-                "hyperparameters": hyperparams,
-            }
-        )
-    )
+    """:return: what identifies a shared-design run, as its checkpoint records it (JSON-compatible; the number of
+    runs and the run's index only when there are several)."""
+    settings = {
+        "env": env_id,
+        "design": "shared",
+        "tasks": [int(k) for k in tasks],
+        "transitions": int(n_transitions),
+        "seed": int(seed),
+        "hyperparameters": hyperparams,
+    }
+    if runs != 1:
+        settings.update(runs=int(runs), run=run)
+    return json.loads(json.dumps(settings))
 
 
 def task_settings(env_id: str, task: int, n_transitions: int, seed: int, hyperparams: dict[str, Any]) -> dict:
@@ -557,14 +700,26 @@ def _remove_stale_temporaries(out: Path) -> None:
             pass
 
 
-def _identity(env_id: str, design: str, tasks: Sequence[int], n: int, seed: int, hyperparams: dict) -> dict:
-    """:return: what identifies a finished task's data: the shared design's also depends on the tasks it shared."""
+def _identity(
+    env_id: str, design: str, tasks: Sequence[int], n: int, seed: int, hyperparams: dict, runs: int = 1
+) -> dict:
+    """:return: what identifies a finished task's data: the shared design's also depends on the tasks it shared
+    (and on its number of runs, when several)."""
     identity = {"env": env_id, "design": design, "transitions": n, "seed": seed, "hyperparameters": hyperparams}
-    return {**identity, "tasks": [int(k) for k in tasks]} if design == "shared" else identity
+    if design != "shared":
+        return identity
+    return {**identity, "tasks": [int(k) for k in tasks], **({"shared_runs": runs} if runs != 1 else {})}
 
 
 def _check_finished(
-    folder: Path, env_id: str, design: str, tasks: Sequence[int], n: int, seed: int, hyperparams: dict[str, Any]
+    folder: Path,
+    env_id: str,
+    design: str,
+    tasks: Sequence[int],
+    n: int,
+    seed: int,
+    hyperparams: dict[str, Any],
+    runs: int = 1,
 ) -> None:
     meta = json.loads((folder / META_FILE).read_text())
     collection = meta["collection"]
@@ -576,8 +731,9 @@ def _check_finished(
         collection["n_transitions"],
         collection["seed"],
         collection["hyperparameters"],
+        collection.get("shared_runs", 1),
     )
-    details = describe_differences(before, _identity(env_id, design, tasks, n, seed, hyperparams))
+    details = describe_differences(before, _identity(env_id, design, tasks, n, seed, hyperparams, runs))
     if details:
         raise DatasetError(
             f"{folder} was collected with other settings ({details}): collect into another folder (--out) or "
@@ -595,6 +751,11 @@ def _collect_shared_job(root: Path, kwargs: dict[str, Any], notify: Notify) -> N
     collect_shared(out=root, report=notify.progress, on_checkpoint=lambda _: notify.files(sent), **kwargs)
 
 
+def _collect_shared_run_job(root: Path, kwargs: dict[str, Any], notify: Notify) -> None:
+    sent = checkpoint_files(shared_checkpoint_path(Path(), kwargs["run"]))
+    collect_shared_run(out=root, report=notify.progress, on_checkpoint=lambda _: notify.files(sent), **kwargs)
+
+
 def collect(
     env_id: str,
     out: str | os.PathLike | None,
@@ -610,6 +771,7 @@ def collect(
     checkpoint: dict[str, Any] | None = None,
     design: str = "per-task",
     namespace: str | None = None,
+    shared_runs: int = 1,
 ) -> list[Path]:
     """Collect one offline dataset per training task (``sb3-dora collect``).
 
@@ -632,6 +794,10 @@ def collect(
         paper's), or ``"shared"``, one SAC run over all ``tasks`` (see the module docstring)
     :param namespace: the Minari namespace of the datasets' ids (and, without ``out``, their folder in Minari's
         root), default the family's: ``sb3-dora/cheetah-gravity`` for ``DoraCheetahGravity-v0``
+    :param shared_runs: the shared design's number of SAC runs (beyond the paper; default 1): each records
+        ``transitions / shared_runs`` of every task's transitions in ``len(tasks) * transitions / shared_runs``
+        steps, so ``shared_runs = len(tasks)`` gives each run a per-task run's length (see the module docstring);
+        the runs are jobs of their own (``n_jobs`` of them at once)
     :return: the folders of all requested tasks (collected now or before)
     :raises ValueError: for bad arguments; :class:`DatasetError` when ``out`` holds other data or other settings'
         checkpoints
@@ -643,11 +809,17 @@ def collect(
         raise ValueError(f"n_jobs must be at least 1, got {n_jobs}.")
     if design not in BEHAVIOUR_DESIGNS:
         raise ValueError(f"Unknown behaviour design {design!r}: use one of {', '.join(BEHAVIOUR_DESIGNS)}.")
+    if isinstance(shared_runs, bool) or not isinstance(shared_runs, (int, np.integer)) or shared_runs < 1:
+        raise ValueError(f"shared_runs must be an integer >= 1, got {shared_runs!r}.")
+    if shared_runs != 1 and design != "shared":
+        raise ValueError(f"shared_runs={shared_runs} needs design='shared' (a per-task design has one run per task).")
     hyperparams = {**load_hyperparams(env_id, config or default_config_path("sac")), **(overrides or {})}
     budget, _, _ = sac_hyperparams(hyperparams)
     n_transitions = int(transitions if transitions is not None else budget)
     if n_transitions < 1:
         raise ValueError(f"transitions must be at least 1, got {transitions}.")
+    if shared_runs > n_transitions:
+        raise ValueError(f"shared_runs={shared_runs} is more than the {n_transitions} transitions per task: use fewer.")
     tasks = list(range(nonstationary_envs.N_TASKS)) if tasks is None else [int(k) for k in tasks]
     for k in tasks:
         nonstationary_envs.tasks.check_task_index(k, "train")
@@ -663,15 +835,18 @@ def collect(
     todo = []
     for k, folder in folders.items():
         if (folder / META_FILE).is_file():
-            _check_finished(folder, env_id, design, tasks, n_transitions, seed, hyperparams)
+            _check_finished(folder, env_id, design, tasks, n_transitions, seed, hyperparams, shared_runs)
         else:
             if design == "per-task":
                 check_task_checkpoints(out, k, task_settings(env_id, k, n_transitions, seed, hyperparams))
             todo.append(k)
     if not todo:
         return list(folders.values())
-    if design == "shared":
+    if design == "shared" and shared_runs == 1:
         check_checkpoints(shared_checkpoint_path(out), shared_settings(env_id, tasks, n_transitions, seed, hyperparams))
+    for run in range(shared_runs if shared_runs > 1 else 0):
+        run_settings = shared_settings(env_id, tasks, n_transitions, seed, hyperparams, runs=shared_runs, run=run)
+        check_checkpoints(shared_checkpoint_path(out, run), run_settings)
 
     kwargs = dict(
         env_id=env_id,
@@ -696,6 +871,25 @@ def collect(
             )
             for k in todo
         ]
+    elif shared_runs > 1:  # one job per unfinished run; the parts are joined below, once they are all in
+        sizes = shared_part_sizes(n_transitions, shared_runs)
+        run_kwargs = {k: v for k, v in kwargs.items() if k not in ("storage", "namespace", "minari_names")}
+        jobs = []
+        for run in range(shared_runs):
+            part = shared_part_path(Path(), run)
+            if (out / part).is_file():
+                continue
+            files = checkpoint_files(shared_checkpoint_path(Path(), run))
+            jobs.append(
+                Job(
+                    f"collect tasks {','.join(map(str, tasks))} (shared behaviour, run {run + 1} of {shared_runs})",
+                    _collect_shared_run_job,
+                    args=({**run_kwargs, "tasks": tasks, "runs": shared_runs, "run": run},),
+                    reads=tuple(files),
+                    writes=(*files, str(_part_model_path(part)), str(part)),
+                    units=len(tasks) * sizes[run],
+                )
+            )
     else:  # one SAC run writes every task: it runs all its steps even when some tasks were written before
         shared = checkpoint_files(shared_checkpoint_path(Path()))
         jobs = [
@@ -716,7 +910,11 @@ def collect(
         smoothing=0.05,
     )
     with bar:
-        (backend or make_backend("local", min(int(n_jobs), len(jobs)))).run(out, jobs, bar)
+        if jobs:
+            (backend or make_backend("local", min(int(n_jobs), len(jobs)))).run(out, jobs, bar)
+    if shared_runs > 1:
+        layout = dict(storage=storage, namespace=namespace, minari_names=minari_names)
+        write_shared_parts(env_id, tasks, out, n_transitions, seed, hyperparams, shared_runs, **layout)
     checkpoints = out / CHECKPOINT_DIR
     if checkpoints.is_dir() and not any(checkpoints.iterdir()):
         checkpoints.rmdir()

@@ -242,7 +242,9 @@ def curves_section(
     intervals = curve_intervals(curves)
     figures = out / "figures"
     write_csv(intervals, path_inside(figures, f"{name}.csv"))
-    title = f"{settings.env_id} ({settings.collect.get('design', BEHAVIOUR_DESIGNS[0])} behaviour data)"
+    design = settings.collect.get("design", BEHAVIOUR_DESIGNS[0])
+    runs = settings.collect.get("shared_runs", 1)
+    title = f"{settings.env_id} ({design}{f', {runs} runs' if runs > 1 else ''} behaviour data)"
     plotting.plot_learning_curves(intervals, path_inside(figures, f"{name}.png"), title)
     spec = settings.curve or {}
     lines = [

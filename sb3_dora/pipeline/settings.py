@@ -248,9 +248,16 @@ def resolve_settings(
     n_timesteps = int(float(dora.pop("n_timesteps")))
     dora.pop("dataset", None)  # the run's own data folder replaces it
     collect = dict(chosen.get("collect") or {})
-    unknown = sorted(set(collect) - {"tasks", "transitions", "sac", "design"})
+    unknown = sorted(set(collect) - {"tasks", "transitions", "sac", "design", "shared_runs"})
     if unknown:
-        raise ValueError(f"Preset {preset!r}: unknown collect keys {unknown}; use tasks, transitions, sac, design.")
+        raise ValueError(
+            f"Preset {preset!r}: unknown collect keys {unknown}; use tasks, transitions, sac, design, shared_runs."
+        )
+    runs = collect.get("shared_runs", 1)
+    if isinstance(runs, bool) or not isinstance(runs, int) or runs < 1:
+        raise ValueError(f"Preset {preset!r}: collect shared_runs must be an integer >= 1, got {runs!r}.")
+    if runs != 1 and collect.get("design") != "shared":
+        raise ValueError(f"Preset {preset!r}: collect shared_runs {runs} needs design: shared.")
     if collect.get("sac") is not None:  # SAC's keys, checked before the run folder is made
         from sb3_dora.data.collect import sac_hyperparams
 

@@ -69,6 +69,7 @@ def collect_stage(
         settings.env_id,
         out / "data",
         design=spec.get("design", BEHAVIOUR_DESIGNS[0]),
+        shared_runs=spec.get("shared_runs", 1),
         tasks=spec.get("tasks"),
         transitions=spec.get("transitions"),
         n_jobs=n_jobs,

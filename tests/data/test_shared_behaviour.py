@@ -151,3 +151,86 @@ def test_designs_do_not_mix_in_one_data_folder(shared: Path, hopper_config: Path
             MultiTaskDataset.load(mixed)
     finally:
         (mixed / "task_00").rename(shared / "task_00")
+
+
+@pytest.fixture(scope="module")
+def two_runs(tmp_path_factory: pytest.TempPathFactory, hopper_config: Path) -> Path:
+    out = tmp_path_factory.mktemp("two_runs")
+    collect("DoraHopperGravity-v0", out, tasks=TASKS, config=hopper_config, progress_bar=False, **TWO_RUNS)
+    return out
+
+
+#: Two shared runs of 200 SAC steps, each recording 100 of every task's 200 transitions.
+TWO_RUNS = dict(design="shared", shared_runs=2)
+
+
+def test_shared_runs_each_give_every_task_its_part(two_runs: Path, hopper_config: Path, tmp_path: Path) -> None:
+    # Run 0 of two is the one-run design with half the transitions (its seed, its 2 x 100 steps): the first half
+    # of every task's data is that run's, exactly; the second half is run 1's.
+    half = tmp_path / "half"
+    collect(
+        "DoraHopperGravity-v0",
+        half,
+        tasks=TASKS,
+        transitions=100,
+        config=hopper_config,
+        progress_bar=False,
+        design="shared",
+    )
+    for k in TASKS:
+        name = f"task_{k:02d}"
+        joined, first = load_task_dataset(two_runs / name), load_task_dataset(half / name)
+        assert len(joined.arrays["rewards"]) == 200
+        for key in ("observations", "actions", "rewards", "next_observations", "terminated"):
+            assert np.array_equal(joined.arrays[key][:100], first.arrays[key])
+        assert np.array_equal(joined.arrays["truncated"][:99], first.arrays["truncated"][:99])
+        # The part's end ends an episode (the next row is another run's reset): truncated unless it terminated.
+        assert joined.arrays["terminated"][99] or joined.arrays["truncated"][99]
+        assert not np.array_equal(joined.arrays["observations"][100:], first.arrays["observations"])
+        # Both parts are the task's own dynamics.
+        replayed = _replayed_next_observations("DoraHopperGravity-v0", k, joined.arrays)
+        assert np.allclose(replayed, joined.arrays["next_observations"], atol=1e-6)
+        collection = joined.meta["collection"]
+        assert collection["shared_runs"] == 2 and len(set(collection["run_seeds"])) == 2
+    assert not (two_runs / "checkpoints").exists()  # the parts are gone once the tasks are written
+
+
+def test_an_interrupted_run_of_several_goes_on_to_the_same_data(
+    two_runs: Path, hopper_config: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    def crash() -> None:
+        raise RuntimeError("simulated crash")
+
+    out = tmp_path / "data"
+    # Run 0 takes the env steps 1 to 200, run 1 the next 200: the crash is at run 1's step 130, after its
+    # checkpoint at step 120.
+    with (
+        acting_at_env_step(monkeypatch, 330, crash, recorder=SharedBehaviourRecorder),
+        pytest.raises(RuntimeError, match="simulated crash"),
+    ):
+        collect(
+            "DoraHopperGravity-v0",
+            out,
+            tasks=TASKS,
+            config=hopper_config,
+            progress_bar=False,
+            checkpoint=CHECKPOINT_EVERY_40,
+            **TWO_RUNS,
+        )
+    assert (out / "checkpoints" / "shared_0.npz").is_file() and not list(out.glob("task_*"))
+    assert load_task_state(shared_checkpoint_path(out, 1)).num_timesteps == 120
+    collect("DoraHopperGravity-v0", out, tasks=TASKS, config=hopper_config, progress_bar=False, **TWO_RUNS)
+    for k in TASKS:
+        name = f"task_{k:02d}"
+        assert load_task_dataset(out / name).meta["checksum"] == load_task_dataset(two_runs / name).meta["checksum"]
+
+
+def test_the_number_of_runs_is_part_of_the_datas_identity(two_runs: Path, hopper_config: Path) -> None:
+    with pytest.raises(DatasetError, match=r"other settings \(.*shared_runs"):
+        collect(
+            "DoraHopperGravity-v0", two_runs, tasks=TASKS, config=hopper_config, progress_bar=False, design="shared"
+        )
+    with pytest.raises(ValueError, match="shared_runs=2 needs design='shared'"):
+        collect("DoraHopperGravity-v0", two_runs, tasks=TASKS, config=hopper_config, shared_runs=2)
+    with pytest.raises(ValueError, match="shared_runs must be an integer >= 1, got 0"):
+        collect("DoraHopperGravity-v0", two_runs, tasks=TASKS, config=hopper_config, design="shared", shared_runs=0)

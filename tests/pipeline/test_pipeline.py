@@ -103,6 +103,8 @@ def test_bad_presets_are_named(tiny_config: Path) -> None:
         assert settings.n_timesteps > 0 and settings.methods
     shared = pipeline.resolve_settings(preset="context-value-shared")
     assert shared.collect["design"] == "shared" and shared.curve["eval_every_steps"] == 2000
+    matched = pipeline.resolve_settings(preset="context-value-shared-matched")
+    assert matched.collect["shared_runs"] == 10 and "shared_runs" not in shared.collect
 
 
 @pytest.mark.parametrize(
@@ -112,8 +114,9 @@ def test_bad_presets_are_named(tiny_config: Path) -> None:
         ("n_episodes: 1", "n_episode: 1", r"Preset 'tiny': unknown evaluate keys \['n_episode'\]; use protocols"),
         ("[iid, ns10]", "[iid, ns5]", r"Preset 'tiny': evaluate protocols must be a list of iid, .*\['iid', 'ns5'\]"),
         ("learning_starts: 100", "learnin_starts: 100", r"collect: sac: Unknown SAC hyperparameters \['learnin_"),
+        ("transitions: 300", "transitions: 300\n      shared_runs: 2", r"collect shared_runs 2 needs design: shared"),
     ],
-    ids=["dora-argument", "evaluate-key", "protocol", "sac-argument"],
+    ids=["dora-argument", "evaluate-key", "protocol", "sac-argument", "shared-runs"],
 )
 def test_a_typo_in_a_preset_is_named_before_any_work(
     replace: str, typo: str, message: str, tiny_config: Path, tmp_path: Path
