@@ -62,7 +62,7 @@ def export_model(run: str | os.PathLike, method: str, seed: int, out: str | os.P
     if method not in settings.methods or not model.is_file():
         raise ValueError(
             f"{run} has no trained model of method {method!r} and seed {seed} (it runs "
-            f"{', '.join(settings.methods)}, seeds {settings.seeds}): train it with "
+            f"{', '.join(settings.methods)}, seeds {list(settings.seeds)}): train it with "
             f"`sb3-dora train --out {run} --methods {method} --seeds {seed}`."
         )
     env_id = settings.env_id

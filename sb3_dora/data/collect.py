@@ -426,6 +426,30 @@ def _part_model_path(part: Path) -> Path:
     return part.with_name(f"{part.stem}_sac.zip")
 
 
+def check_shared_part(part: Path, settings: dict[str, Any]) -> None:
+    """Refuse a finished run's part recorded with other settings (a collection of before into the same folder).
+
+    :raises DatasetError: naming the part and the fix
+    """
+    with np.load(part) as stored:
+        recorded = json.loads(str(stored["settings"]))
+    details = describe_differences(recorded, settings)
+    if details:
+        raise DatasetError(
+            f"{part} is a shared run's part recorded with other settings ({details}): collect into another folder "
+            f"(--out), or delete {part.parent} to collect the runs again."
+        )
+
+
+def _remove_shared_parts(out: Path, runs: int) -> None:
+    """Remove every run's part, final model and checkpoints (once the tasks are written, or left over from an
+    interrupted removal)."""
+    for run in range(runs):
+        part = shared_part_path(out, run)
+        for path in (_part_model_path(part), part, *checkpoint_files(shared_checkpoint_path(out, run))):
+            Path(path).unlink(missing_ok=True)
+
+
 def collect_shared_run(
     env_id: str,
     tasks: Sequence[int],
@@ -451,11 +475,7 @@ def collect_shared_run(
     part = shared_part_path(out, run)
     settings = shared_settings(env_id, tasks, n_transitions, seed, hyperparams, runs=runs, run=run)
     if part.is_file():
-        with np.load(part) as stored:
-            if json.loads(str(stored["settings"])) != settings:
-                raise DatasetError(
-                    f"{part} was recorded with other settings: delete {part.parent} to collect the run again."
-                )
+        check_shared_part(part, settings)
         return part
     _, policy, sac_kwargs = sac_hyperparams(hyperparams)
     tasks = [int(k) for k in tasks]
@@ -500,6 +520,8 @@ def write_shared_parts(
     """
     tasks = [int(k) for k in tasks]
     parts = [shared_part_path(out, run) for run in range(runs)]
+    for run, part in enumerate(parts):
+        check_shared_part(part, shared_settings(env_id, tasks, n_transitions, seed, hyperparams, runs=runs, run=run))
     collection = {**_collection_meta("shared", hyperparams, seed, shared_seed(seed), n_transitions), "tasks": tasks}
     collection.update(shared_runs=int(runs), run_seeds=[shared_seed(seed, run) for run in range(runs)])
     del collection["task_seed"]  # one seed per run instead
@@ -508,7 +530,10 @@ def write_shared_parts(
     spaces = probe.observation_space, probe.action_space
     probe.close()
     folders = []
-    loaded = [dict(np.load(part)) for part in parts]
+    loaded = []
+    for part in parts:
+        with np.load(part) as stored:
+            loaded.append(dict(stored))
     for k in tasks:
         folder = Path(out) / task_dir_name(k, minari_names)
         if not (folder / META_FILE).is_file():
@@ -531,9 +556,7 @@ def write_shared_parts(
                 minari_names=minari_names,
             )
         folders.append(folder)
-    for part in parts:  # only once every dataset is in place
-        _part_model_path(part).unlink(missing_ok=True)
-        part.unlink(missing_ok=True)
+    _remove_shared_parts(Path(out), runs)  # only once every dataset is in place
     return folders
 
 
@@ -841,12 +864,16 @@ def collect(
                 check_task_checkpoints(out, k, task_settings(env_id, k, n_transitions, seed, hyperparams))
             todo.append(k)
     if not todo:
+        if shared_runs > 1:
+            _remove_shared_parts(out, shared_runs)  # left over from an interrupted removal
         return list(folders.values())
     if design == "shared" and shared_runs == 1:
         check_checkpoints(shared_checkpoint_path(out), shared_settings(env_id, tasks, n_transitions, seed, hyperparams))
     for run in range(shared_runs if shared_runs > 1 else 0):
         run_settings = shared_settings(env_id, tasks, n_transitions, seed, hyperparams, runs=shared_runs, run=run)
         check_checkpoints(shared_checkpoint_path(out, run), run_settings)
+        if shared_part_path(out, run).is_file():
+            check_shared_part(shared_part_path(out, run), run_settings)
 
     kwargs = dict(
         env_id=env_id,

@@ -43,7 +43,7 @@ def prepare_run(out: str | os.PathLike, settings: RunSettings) -> Path:
     """
     out = Path(out)
     run_file = out / RUN_FILE
-    mine = upgraded_settings(settings.to_dict())
+    mine = upgraded_settings(json.loads(json.dumps(settings.to_dict())))  # as run.json gives it back
     methods = dict(mine["methods"])
     if run_file.is_file():
         previous = upgraded_settings(_read_run_file(run_file))

@@ -258,6 +258,11 @@ def resolve_settings(
         raise ValueError(f"Preset {preset!r}: collect shared_runs must be an integer >= 1, got {runs!r}.")
     if runs != 1 and collect.get("design") != "shared":
         raise ValueError(f"Preset {preset!r}: collect shared_runs {runs} needs design: shared.")
+    if collect.get("transitions") is not None and runs > int(collect["transitions"]):
+        raise ValueError(
+            f"Preset {preset!r}: collect shared_runs {runs} is more than its {collect['transitions']} "
+            "transitions per task: use fewer."
+        )
     if collect.get("sac") is not None:  # SAC's keys, checked before the run folder is made
         from sb3_dora.data.collect import sac_hyperparams
 

@@ -219,13 +219,20 @@ def test_an_interrupted_run_of_several_goes_on_to_the_same_data(
         )
     assert (out / "checkpoints" / "shared_0.npz").is_file() and not list(out.glob("task_*"))
     assert load_task_state(shared_checkpoint_path(out, 1)).num_timesteps == 120
+    # A finished run's part of this collection is not taken into another one (here another seed).
+    other = r"shared_0\.npz is a shared run's part recorded with other settings \(seed: 0 there, 1 now\)"
+    with pytest.raises(DatasetError, match=other):
+        collect("DoraHopperGravity-v0", out, tasks=TASKS, config=hopper_config, seed=1, **TWO_RUNS)
     collect("DoraHopperGravity-v0", out, tasks=TASKS, config=hopper_config, progress_bar=False, **TWO_RUNS)
     for k in TASKS:
         name = f"task_{k:02d}"
         assert load_task_dataset(out / name).meta["checksum"] == load_task_dataset(two_runs / name).meta["checksum"]
+    assert not (out / "checkpoints").exists()  # parts, final models and run 1's checkpoints all removed
 
 
-def test_the_number_of_runs_is_part_of_the_datas_identity(two_runs: Path, hopper_config: Path) -> None:
+def test_the_number_of_runs_is_part_of_the_datas_identity(shared: Path, two_runs: Path, hopper_config: Path) -> None:
+    with pytest.raises(DatasetError, match=r"other settings \(.*shared_runs"):
+        collect("DoraHopperGravity-v0", shared, tasks=TASKS, config=hopper_config, progress_bar=False, **TWO_RUNS)
     with pytest.raises(DatasetError, match=r"other settings \(.*shared_runs"):
         collect(
             "DoraHopperGravity-v0", two_runs, tasks=TASKS, config=hopper_config, progress_bar=False, design="shared"

@@ -416,3 +416,17 @@ def test_a_run_with_curves_on_shared_behaviour_data(tmp_path: Path) -> None:
     config.write_text(TINY_DORA_YAML + CURVES_PRESET.replace("design: shared", "design: per-task"))
     with pytest.raises(ValueError, match=r"differ in: collect"):
         pipeline.run(out, preset="tiny-curves", config=config, n_jobs=1, progress_bar=False)
+
+
+def test_a_presets_shared_runs_reach_the_collection(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from conftest import TINY_DORA_YAML
+
+    config = tmp_path / "runs.yml"
+    config.write_text(TINY_DORA_YAML + CURVES_PRESET.replace("design: shared", "design: shared\n      shared_runs: 2"))
+    settings = pipeline.resolve_settings(preset="tiny-curves", config=config)
+    pipeline.collect_stage(tmp_path / "run", settings, progress_bar=False)
+    meta = json.loads((tmp_path / "run" / "data" / "task_09" / "meta.json").read_text())
+    assert meta["collection"]["shared_runs"] == 2 and meta["n_transitions"] == 300
+    # The command line's --shared-runs reaches the collection too (here refused: it needs the shared design).
+    assert main(["collect", "--env", "DoraPendulumGravity-v0", "--out", str(tmp_path / "d"), "--shared-runs", "2"]) == 1
+    assert "shared_runs=2 needs design='shared'" in capsys.readouterr().err
