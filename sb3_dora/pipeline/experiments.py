@@ -15,6 +15,9 @@ training resumes, and the backends run the jobs. Experiments that share a folder
 variants they have in common (``no-debias`` and ``beta`` both have DORA) as long as their run settings agree; a
 folder's settings are checked as a run's are. A variant that resolves to its method's own settings on this env
 and preset (``dora-beta1`` where the env's beta is 1) is trained once, as the method.
+
+Why one module of this length (about 400 lines): resolving a study's variants and writing its table share the
+variants' identities (which variant is trained as which method); split, each half would need the other's.
 """
 
 from __future__ import annotations
