@@ -410,15 +410,19 @@ def collect_shared(
 
 
 def shared_part_sizes(n_transitions: int, runs: int) -> list[int]:
-    """:return: the transitions per task that each of ``runs`` shared runs records (they add up to
-    ``n_transitions``; the first runs take one more when it does not divide)."""
+    """
+    :return: the transitions per task that each of ``runs`` shared runs records (they add up to
+        ``n_transitions``; the first runs take one more when it does not divide).
+    """
     base, extra = divmod(int(n_transitions), int(runs))
     return [base + (1 if run < extra else 0) for run in range(int(runs))]
 
 
 def shared_part_path(out: str | os.PathLike, run: int) -> Path:
-    """:return: where a finished run of a multi-run shared design keeps its recorded transitions until every run is
-    finished (its final SAC model beside it, ``..._sac.zip``)."""
+    """
+    :return: where a finished run of a multi-run shared design keeps its recorded transitions until every run is
+        finished (its final SAC model beside it, ``..._sac.zip``).
+    """
     return Path(out) / CHECKPOINT_DIR / f"shared_{int(run)}.npz"
 
 
@@ -639,15 +643,19 @@ def _collection_meta(design: str, hyperparams: dict[str, Any], seed: int, run_se
 
 
 def shared_seed(seed: int, run: int = 0) -> int:
-    """:return: the seed of a shared design's SAC run (and of its task draws), derived from the collection seed
-    (run 0's is the one-run design's)."""
+    """
+    :return: the seed of a shared design's SAC run (and of its task draws), derived from the collection seed
+        (run 0's is the one-run design's).
+    """
     entropy = [int(seed), 0x5EED] if run == 0 else [int(seed), 0x5EED, int(run)]
     return int(np.random.SeedSequence(entropy).generate_state(1)[0] % (2**31))
 
 
 def shared_checkpoint_path(out: str | os.PathLike, run: int | None = None) -> Path:
-    """:return: where an unfinished shared-design run keeps its checkpoint (and the previous one beside it): the
-    one-run design's, or run ``run``'s of several."""
+    """
+    :return: where an unfinished shared-design run keeps its checkpoint (and the previous one beside it): the
+        one-run design's, or run ``run``'s of several.
+    """
     return Path(out) / CHECKPOINT_DIR / ("shared.zip" if run is None else f"shared_{int(run)}.zip")
 
 
@@ -660,8 +668,10 @@ def shared_settings(
     runs: int = 1,
     run: int | None = None,
 ) -> dict[str, Any]:
-    """:return: what identifies a shared-design run, as its checkpoint records it (JSON-compatible; the number of
-    runs and the run's index only when there are several)."""
+    """
+    :return: what identifies a shared-design run, as its checkpoint records it (JSON-compatible; the number of
+        runs and the run's index only when there are several).
+    """
     settings = {
         "env": env_id,
         "design": "shared",
@@ -726,8 +736,10 @@ def _remove_stale_temporaries(out: Path) -> None:
 def _identity(
     env_id: str, design: str, tasks: Sequence[int], n: int, seed: int, hyperparams: dict, runs: int = 1
 ) -> dict:
-    """:return: what identifies a finished task's data: the shared design's also depends on the tasks it shared
-    (and on its number of runs, when several)."""
+    """
+    :return: what identifies a finished task's data: the shared design's also depends on the tasks it shared
+        (and on its number of runs, when several).
+    """
     identity = {"env": env_id, "design": design, "transitions": n, "seed": seed, "hyperparameters": hyperparams}
     if design != "shared":
         return identity
@@ -950,8 +962,10 @@ def collect(
 
 
 def _checked_namespace(namespace: str) -> str:
-    """:return: the namespace, if Minari accepts it (letters, digits, ``-``, ``_``, parts joined by ``/``)
-    :raises ValueError: otherwise"""
+    """
+    :return: the namespace, if Minari accepts it (letters, digits, ``-``, ``_``, parts joined by ``/``)
+    :raises ValueError: otherwise
+    """
     from minari.namespace import validate_namespace
 
     try:
@@ -964,8 +978,10 @@ def _checked_namespace(namespace: str) -> str:
 
 
 def _namespace_folder(namespace: str, env_id: str) -> Path:
-    """:return: the folder of a namespace in Minari's root, created with its ``namespace_metadata.json`` (which
-    ``minari list local`` and :func:`minari.namespace.list_local_namespaces` read) if it has none"""
+    """
+    :return: the folder of a namespace in Minari's root, created with its ``namespace_metadata.json`` (which
+        ``minari list local`` and :func:`minari.namespace.list_local_namespaces` read) if it has none
+    """
     from minari.namespace import NAMESPACE_METADATA_FILENAME, create_namespace
 
     folder = minari_root() / namespace
